@@ -157,7 +157,7 @@ class DiscreteFeedback:
 
     @property
     def state(self):
-        """Internal state (direct form II transposed delays), a copy."""
+        """Return a copy of the internal state (direct form II transposed delays)."""
         return list(self._z)
 
     @state.setter

@@ -5,8 +5,9 @@ A move of distance ``D`` [m] follows the quintic (minimum-jerk) profile
 ``s(t) = D (10 tau^3 - 15 tau^4 + 6 tau^5)``, ``tau = t / T``, whose peak
 acceleration is ``10 / sqrt(3) * D / T^2``; a move is therefore specified by its
 distance and peak acceleration. A task is a list of moves, each going out and
-coming back with a dwell after every segment, so a trial ends where it starts
-and every trial starts from the same state.
+coming back with a dwell after every segment; the last segment is followed
+by a longer settle, so a trial ends where it starts, at rest, and the next trial
+starts from the same state (the feedback loop, integrator included, settles).
 """
 
 import hashlib
@@ -78,9 +79,11 @@ class TaskSpec:
     accelerations : tuple of float
         Peak acceleration of each move [m/s^2], each > 0; same length.
     dwell : float
-        Rest after every segment [s].
+        Rest after every segment but the last [s].
     lead : float
         Rest before the first move [s].
+    settle : float
+        Rest after the last segment [s], long enough for the loop to settle.
 
     """
 
@@ -88,6 +91,7 @@ class TaskSpec:
     accelerations: tuple = field(default=(20.0, 35.0, 50.0, 65.0, 80.0))
     dwell: float = 0.02
     lead: float = 0.01
+    settle: float = 0.1
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
@@ -104,7 +108,7 @@ class TaskSpec:
             for v in values:
                 if not (math.isfinite(v) and 0.0 < v <= hi):
                     raise ValueError(f'{name} value {v!r} must be in (0, {hi}]')
-        for name in ('dwell', 'lead'):
+        for name in ('dwell', 'lead', 'settle'):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and 0.0 <= v <= 10.0):
                 raise ValueError(f'task.{name} = {v!r} must be in [0, 10] s')
@@ -112,15 +116,20 @@ class TaskSpec:
     @property
     def task_id(self):
         """Short stable hash of the task, to match trial records to tasks."""
-        text = json.dumps([self.distances, self.accelerations, self.dwell, self.lead])
+        text = json.dumps([self.distances, self.accelerations, self.dwell, self.lead,
+                           self.settle])
         return hashlib.sha1(text.encode()).hexdigest()[:12]
 
     def duration(self):
         """Total duration of the task [s]."""
-        total = self.lead
+        total = self.lead + self.settle - self.dwell
         for d, a in zip(self.distances, self.accelerations):
             total += 2.0 * (quintic_duration(d, a) + self.dwell)
         return total
+
+    def settle_samples(self, sample_time):
+        """Return the number of samples of the final settle."""
+        return int(self.settle / sample_time)
 
 
 def task_reference(task, sample_time, max_samples=10_000_000):

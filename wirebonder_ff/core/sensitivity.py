@@ -85,7 +85,7 @@ class StateSpaceFilter:
 
     @property
     def order(self):
-        """Number of states."""
+        """Return the number of states."""
         return self.a.shape[0]
 
     def apply(self, x):

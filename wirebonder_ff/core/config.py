@@ -1,0 +1,364 @@
+"""
+Parameters of the node set, their ranges, and the YAML configuration.
+
+One table, :data:`PARAMETERS`, lists every tunable of every node with its
+default, unit, description and allowed range. The nodes declare their ROS
+parameters from it (descriptors with ranges) and validate changes with
+:func:`check_value`; the offline core loads a ``config/*.yaml`` (the
+``node: ros__parameters:`` form) through the same table with
+:func:`load_config`, so a value the nodes refuse is refused offline too.
+"""
+
+import math
+from dataclasses import dataclass
+
+import yaml
+
+from .feedback import PidGains
+from .plant import PlantParameters
+from .reference import TaskSpec
+from .simulation import FEEDFORWARD_MODES, FeedforwardSpec
+
+__all__ = ['ParameterSpec', 'PARAMETERS', 'check_value', 'node_defaults', 'Config',
+           'load_config', 'config_from_dict']
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """
+    One parameter of one node.
+
+    Attributes
+    ----------
+    name : str
+        Parameter name, e.g. ``task.distances``.
+    default : object
+        Default value; its type is the parameter's type (float, int, bool, str,
+        list of float).
+    description : str
+        What it is, with its unit.
+    low, high : float
+        Inclusive range of a number or of every element of a list.
+    choices : tuple of str
+        Allowed values of a string parameter.
+    max_length : int
+        Maximum length of a list parameter.
+
+    """
+
+    name: str
+    default: object
+    description: str
+    low: float = -math.inf
+    high: float = math.inf
+    choices: tuple = ()
+    max_length: int = 64
+
+
+def _p(*args, **kwargs):
+    return ParameterSpec(*args, **kwargs)
+
+
+_MODES = ('lockstep', 'realtime')
+
+PARAMETERS = {
+    'plant_simulator': (
+        _p('mass', 0.9, 'moving mass m [kg]', 1e-3, 1e3),
+        _p('motor_constant', 15.0, 'motor constant Kf [N/A]', 1e-3, 1e4),
+        _p('damping', 3.0, 'viscous damping d [N s/m]', 0.0, 1e4),
+        _p('i_max', 10.0, 'current saturation parameter i_max [A]', 1e-3, 1e6),
+        _p('noise_std', 2e-8, 'encoder noise standard deviation [m]', 0.0, 1e-3),
+        _p('encoder_resolution', 5e-9, 'encoder quantisation step [m], 0 = off', 0.0, 1e-3),
+        _p('flex_frequency_hz', 0.0, 'flexible mode frequency [Hz], 0 = off', 0.0, 1e5),
+        _p('flex_damping', 0.05, 'flexible mode relative damping [-]', 0.0, 10.0),
+        _p('servo_rate_hz', 2000.0, 'servo (sample) rate [Hz]', 10.0, 1e5),
+        _p('mode', 'lockstep', 'lockstep (deterministic) or realtime (wall clock)',
+           choices=_MODES),
+        _p('seed', 1, 'seed of the encoder noise', 0, 2 ** 31 - 1),
+        _p('publish_clock', True, 'publish simulated time on /clock (lockstep)'),
+        _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
+    ),
+    'controller': (
+        _p('servo_rate_hz', 2000.0, 'servo rate [Hz], equal to the plant', 10.0, 1e5),
+        _p('mode', 'lockstep', 'lockstep or realtime, equal to the plant', choices=_MODES),
+        _p('feedback.kp', 2842.446, 'PID proportional gain [A/m]', 0.0, 1e9),
+        _p('feedback.ki', 107157.69, 'PID integral gain [A/(m s)]', 0.0, 1e12),
+        _p('feedback.kd', 20.10619, 'PID derivative gain [A s/m]', 0.0, 1e6),
+        _p('feedback.tau', 8.841941e-4, 'PID derivative filter time constant [s]', 0.0, 1.0),
+        _p('u_max', 12.0, 'actuator limit [A]', 1e-3, 1e4),
+        _p('error_limit', 2e-3, 'tracking error that aborts a trial [m]', 1e-9, 1.0),
+        _p('task.distances', [0.01] * 5, 'move distances [m], out and back', 1e-6, 1.0),
+        _p('task.accelerations', [20.0, 35.0, 50.0, 65.0, 80.0],
+           'peak accelerations of the moves [m/s^2]', 1e-3, 1e4),
+        _p('task.dwell', 0.02, 'rest after every segment [s]', 0.0, 10.0),
+        _p('task.lead', 0.01, 'rest before the first move [s]', 0.0, 10.0),
+        _p('task.settle', 0.1, 'rest after the last move [s]; NOILC keeps f at zero here',
+           0.0, 10.0),
+        _p('feedforward.mode', 'none', 'none | linear | wiener | ilc',
+           choices=FEEDFORWARD_MODES),
+        _p('feedforward.theta', [0.0, 0.0],
+           '[theta1 A s/m, theta2 A s^2/m] of F(theta) r', -1e6, 1e6, max_length=2),
+        _p('feedforward.phi', 10.0, 'saturation parameter phi of the Wiener feedforward [A]',
+           1e-6, 1e9),
+        _p('feedforward.signal', [0.0], 'learned feedforward for mode ilc [A], one per sample',
+           -1e6, 1e6, max_length=10_000_000),
+        _p('monitoring.publish', True, 'publish reference, tracking_error, feedforward'),
+        _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
+    ),
+    'ilc_learner': (
+        _p('model.mass', 0.93, 'nominal moving mass [kg]', 1e-3, 1e3),
+        _p('model.motor_constant', 14.6, 'nominal motor constant [N/A]', 1e-3, 1e4),
+        _p('model.damping', 2.5, 'nominal damping [N s/m]', 0.0, 1e4),
+        _p('ilc.trials', 10, 'NOILC trials per run_ilc call', 1, 1000),
+        _p('ilc.wf_relative', 1e-6, 'robustness weight relative to we max|SP_hat|^2',
+           1e-12, 1e6),
+        _p('ilc.we', 1.0, 'error weight', 1e-12, 1e12),
+        _p('ilc_bf.trials', 6, 'ILC-BF trials per run_ilc_bf call', 1, 1000),
+        _p('ilc_bf.mode', 'wiener', 'wiener (phi fixed at the fit) or linear',
+           choices=('wiener', 'linear')),
+        _p('ilc_bf.w_relative', 1e-8, 'ILC-BF robustness weight (relative)', 0.0, 1e6),
+        _p('fit.grid_points', 24, 'phi values in the global search of the fit', 2, 1000),
+        _p('trial_timeout', 60.0, 'time allowed for one trial [s]', 0.1, 3600.0),
+    ),
+    'reproduce': (
+        _p('flexibility.distances',
+           [0.004, 0.007, 0.01, 0.014, 0.02, 0.01, 0.01, 0.01, 0.01, 0.01],
+           'distances of the single-move references of the flexibility study [m]', 1e-6, 1.0),
+        _p('flexibility.accelerations',
+           [50.0, 50.0, 50.0, 50.0, 50.0, 20.0, 35.0, 50.0, 65.0, 80.0],
+           'their peak accelerations [m/s^2]', 1e-3, 1e4),
+        _p('extrapolation.distances', [0.006, 0.012, 0.016, 0.008],
+           'distances of the unseen references [m]', 1e-6, 1.0),
+        _p('extrapolation.accelerations', [30.0, 45.0, 70.0, 75.0],
+           'their peak accelerations [m/s^2]', 1e-3, 1e4),
+        _p('landscape.points', 41, 'grid points per axis of the cost landscape', 3, 401),
+    ),
+}
+
+
+def _spec(node, name):
+    for spec in PARAMETERS[node]:
+        if spec.name == name:
+            return spec
+    raise KeyError(f'{node} has no parameter {name!r}')
+
+
+def check_value(node, name, value):
+    """
+    Validate one parameter value.
+
+    Parameters
+    ----------
+    node : str
+        Node name (a key of :data:`PARAMETERS`).
+    name : str
+        Parameter name.
+    value : object
+        Proposed value.
+
+    Returns
+    -------
+    object
+        The value converted to the parameter's type.
+
+    Raises
+    ------
+    ValueError
+        With a reason that names the parameter, the value and the allowed range.
+
+    """
+    spec = _spec(node, name)
+    default = spec.default
+
+    def fail(what):
+        shown = value if not isinstance(value, (list, tuple)) or len(value) < 8 else \
+            f'[{len(value)} values]'
+        raise ValueError(f'{node}.{name} = {shown!r} refused: {what}')
+
+    def number(v):
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            fail(f'expected a number, got {type(v).__name__}')
+        v = float(v)
+        if not math.isfinite(v) or not (spec.low <= v <= spec.high):
+            fail(f'allowed range is [{spec.low:g}, {spec.high:g}]')
+        return v
+
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            fail('expected true or false')
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            fail('expected an integer')
+        number(value)
+        return int(value)
+    if isinstance(default, float):
+        return number(value)
+    if isinstance(default, str):
+        if not isinstance(value, str) or (spec.choices and value not in spec.choices):
+            fail(f'allowed values are {", ".join(spec.choices)}')
+        return value
+    if not isinstance(value, (list, tuple)):
+        fail('expected a list of numbers')
+    if len(value) == 0 or len(value) > spec.max_length:
+        fail(f'length must be 1 .. {spec.max_length}')
+    return [number(v) for v in value]
+
+
+def node_defaults(node):
+    """Return ``{name: default}`` of one node."""
+    return {spec.name: spec.default for spec in PARAMETERS[node]}
+
+
+@dataclass
+class Config:
+    """
+    The whole configuration, validated.
+
+    Attributes
+    ----------
+    values : dict
+        ``{node: {name: value}}`` for every node of :data:`PARAMETERS`.
+
+    """
+
+    values: dict
+
+    def __getitem__(self, node):
+        """Return the parameter dict of one node."""
+        return self.values[node]
+
+    @property
+    def plant(self):
+        """Return the simulated truth as PlantParameters."""
+        p = self.values['plant_simulator']
+        return PlantParameters(
+            mass=p['mass'], motor_constant=p['motor_constant'], damping=p['damping'],
+            i_max=p['i_max'], servo_rate_hz=p['servo_rate_hz'], noise_std=p['noise_std'],
+            encoder_resolution=p['encoder_resolution'],
+            flex_frequency_hz=p['flex_frequency_hz'], flex_damping=p['flex_damping'],
+            seed=p['seed'])
+
+    @property
+    def nominal_model(self):
+        """Return the learner's nominal linear model (rigid body, no saturation)."""
+        m = self.values['ilc_learner']
+        return PlantParameters(mass=m['model.mass'], motor_constant=m['model.motor_constant'],
+                               damping=m['model.damping'], i_max=math.inf,
+                               servo_rate_hz=self.values['controller']['servo_rate_hz'],
+                               noise_std=0.0, encoder_resolution=0.0)
+
+    @property
+    def gains(self):
+        """Return the controller's PID gains."""
+        return gains_from(self.values['controller'])
+
+    @property
+    def task(self):
+        """Return the controller's task."""
+        return task_from(self.values['controller'])
+
+    @property
+    def feedforward(self):
+        """Return the controller's feedforward spec (without a learned signal)."""
+        c = self.values['controller']
+        return FeedforwardSpec(mode=c['feedforward.mode'], theta=tuple(c['feedforward.theta']),
+                               phi=c['feedforward.phi'])
+
+
+def gains_from(values):
+    """Return PidGains from a controller parameter dict."""
+    return PidGains(kp=values['feedback.kp'], ki=values['feedback.ki'],
+                    kd=values['feedback.kd'], tau=values['feedback.tau'])
+
+
+def task_from(values, prefix='task.'):
+    """Return a TaskSpec from a parameter dict with ``task.*`` entries."""
+    return TaskSpec(distances=tuple(values[prefix + 'distances']),
+                    accelerations=tuple(values[prefix + 'accelerations']),
+                    dwell=values.get(prefix + 'dwell', 0.02),
+                    lead=values.get(prefix + 'lead', 0.01),
+                    settle=values.get(prefix + 'settle', 0.1))
+
+
+def config_from_dict(data, source='<dict>'):
+    """
+    Validate a ``{node: {'ros__parameters': {...}}}`` mapping.
+
+    Unknown nodes and parameters are refused (a typo must not be silently
+    ignored); missing ones take their defaults.
+
+    Parameters
+    ----------
+    data : dict
+        Parsed YAML.
+    source : str
+        Name of the source, for messages.
+
+    Returns
+    -------
+    Config
+        The validated configuration.
+
+    """
+    if not isinstance(data, dict):
+        raise ValueError(f'{source}: expected a mapping of node names')
+    values = {node: node_defaults(node) for node in PARAMETERS}
+    for node, block in data.items():
+        if node not in PARAMETERS:
+            raise ValueError(f'{source}: unknown node {node!r} (known: '
+                             f'{", ".join(PARAMETERS)})')
+        if not isinstance(block, dict) or set(block) != {'ros__parameters'}:
+            raise ValueError(f'{source}: {node} must hold exactly one ros__parameters block')
+        params = block['ros__parameters'] or {}
+        for name, value in _flatten(params):
+            try:
+                values[node][name] = check_value(node, name, value)
+            except KeyError as err:
+                raise ValueError(f'{source}: {err.args[0]}') from None
+            except ValueError as err:
+                raise ValueError(f'{source}: {err}') from None
+    cfg = Config(values)
+    rate_p = values['plant_simulator']['servo_rate_hz']
+    rate_c = values['controller']['servo_rate_hz']
+    if rate_p != rate_c:
+        raise ValueError(f'{source}: servo_rate_hz of plant_simulator ({rate_p}) and '
+                         f'controller ({rate_c}) differ')
+    try:
+        cfg.plant, cfg.gains, cfg.task, cfg.feedforward, cfg.nominal_model
+        task_from(values['reproduce'], 'flexibility.')
+        task_from(values['reproduce'], 'extrapolation.')
+    except ValueError as err:
+        raise ValueError(f'{source}: {err}') from None
+    return cfg
+
+
+def _flatten(params, prefix=''):
+    for key, value in params.items():
+        if isinstance(value, dict):
+            yield from _flatten(value, f'{prefix}{key}.')
+        else:
+            yield f'{prefix}{key}', value
+
+
+def load_config(path):
+    """
+    Load and validate a configuration file.
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        YAML in the ``node: ros__parameters:`` form of ``config/``.
+
+    Returns
+    -------
+    Config
+        The validated configuration.
+
+    """
+    with open(path, encoding='utf-8') as handle:
+        try:
+            data = yaml.safe_load(handle)
+        except yaml.YAMLError as err:
+            raise ValueError(f'{path}: not valid YAML: {err}') from None
+    return config_from_dict(data, str(path))

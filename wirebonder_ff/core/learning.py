@@ -1,0 +1,249 @@
+"""
+The learning procedure of the paper, independent of how trials are run.
+
+:class:`FeedforwardLearner` holds what has been learned (the NOILC signal, the
+fitted parameters, the trial history) and runs NOILC, the control-relevant fit
+and ILC-BF against a *trial backend*: any object with
+
+- ``sample_time`` [s] and ``gains`` (PidGains of the controller),
+- ``run(spec)`` returning a :class:`~wirebonder_ff.core.simulation.TrialRecord`
+  of one trial of the backend's current task with feedforward ``spec``.
+
+The offline core uses :class:`SimulationBackend`; the ``ilc_learner`` node uses
+a backend that runs trials through the controller's services and topics.
+"""
+
+import math
+
+import numpy as np
+
+from .ilc_bf import run_ilc_bf
+from .noilc import NoilcSolver
+from .plant import HammersteinPlant
+from .reference import task_reference
+from .sensitivity import ProcessSensitivity
+from .simulation import ClosedLoop, FeedforwardSpec, ServoController
+from .feedback import DiscreteFeedback
+from .wiener import fit_linear, fit_wiener
+
+__all__ = ['LearningError', 'FeedforwardLearner', 'SimulationBackend']
+
+
+class LearningError(RuntimeError):
+    """A learning step cannot run in the current state (the message says why)."""
+
+
+class SimulationBackend:
+    """
+    Trials run by the core simulation (plant and controller in one process).
+
+    Parameters
+    ----------
+    config : wirebonder_ff.core.config.Config
+        Plant, controller and task.
+
+    """
+
+    def __init__(self, config):
+        self.config = config
+        self.sample_time = config.plant.sample_time
+        self.gains = config.gains
+        c = config['controller']
+        feedback = DiscreteFeedback.from_gains(self.gains, self.sample_time)
+        controller = ServoController(feedback, c['u_max'], c['error_limit'])
+        self.loop = ClosedLoop(HammersteinPlant(config.plant), controller, self.sample_time)
+        self.set_task(config.task)
+
+    def set_task(self, task):
+        """Select the task of the next trials."""
+        self.task = task
+        self.reference = task_reference(task, self.sample_time)
+        self.settle_samples = task.settle_samples(self.sample_time)
+
+    def run(self, spec):
+        """Run one trial of the current task with feedforward ``spec``."""
+        rec = self.loop.run(self.reference, spec)
+        rec.meta['task_id'] = self.task.task_id
+        return rec
+
+
+class FeedforwardLearner:
+    """
+    NOILC, the control-relevant Wiener fit and ILC-BF, with their state.
+
+    Parameters
+    ----------
+    nominal_model : wirebonder_ff.core.plant.PlantParameters
+        The learner's nominal linear model of the plant.
+    wf_relative, we : float
+        NOILC weights (see :class:`~wirebonder_ff.core.noilc.NoilcSolver`).
+    grid_points : int
+        Global-search size of the fit.
+    ilc_bf_w_relative : float
+        ILC-BF robustness weight.
+
+    """
+
+    def __init__(self, nominal_model, wf_relative=1e-4, we=1.0, grid_points=24,
+                 ilc_bf_w_relative=1e-8):
+        self.nominal_model = nominal_model
+        self.wf_relative = wf_relative
+        self.we = we
+        self.grid_points = grid_points
+        self.ilc_bf_w_relative = ilc_bf_w_relative
+        self._models = {}
+        self.reset()
+
+    def reset(self):
+        """Forget every learned signal and parameter."""
+        self.reference = None
+        self.task_id = None
+        self.feedforward = None      # f of the last NOILC trial [A]
+        self.next_feedforward = None  # f after the last update [A]
+        self.noilc_rms = []
+        self.wiener = None
+        self.linear = None
+        self.ilc_bf = {}
+
+    def model(self, sample_time, gains, end_samples=0):
+        """Return the (cached) SP_hat and NOILC solver for a controller."""
+        key = (sample_time, gains, self.wf_relative, self.we, end_samples)
+        if key not in self._models:
+            nominal = self.nominal_model
+            if nominal.sample_time != sample_time:
+                from dataclasses import replace
+                nominal = replace(nominal, servo_rate_hz=1.0 / sample_time)
+            sp = ProcessSensitivity.from_models(nominal, gains)
+            self._models = {key: (sp, NoilcSolver(sp, self.wf_relative, self.we,
+                                                  end_samples=end_samples))}
+        return self._models[key]
+
+    def run_ilc(self, backend, trials, progress=None, keep=False):
+        """
+        NOILC trials on the backend's current task.
+
+        Parameters
+        ----------
+        backend : object
+            Trial backend (see the module docstring).
+        trials : int
+            Number of trials; each is followed by an update.
+        progress : callable, optional
+            ``progress(index, record)`` after every trial.
+        keep : bool
+            Continue from the learned signal if it belongs to the same task.
+
+        Returns
+        -------
+        list of float
+            Rms error of every trial [m].
+
+        """
+        sp, solver = self.model(backend.sample_time, backend.gains, backend.settle_samples)
+        f = None
+        if keep and self.next_feedforward is not None:
+            f = self.next_feedforward
+        rms = []
+        for j in range(int(trials)):
+            spec = FeedforwardSpec('ilc', signal=() if f is None else tuple(f)) \
+                if f is not None else FeedforwardSpec('none')
+            rec = backend.run(spec)
+            self._check_record(rec)
+            if self.reference is not None and self.task_id != rec.meta.get('task_id') \
+                    and (keep or j > 0):
+                raise LearningError('the task changed during NOILC')
+            self.reference = rec.r.copy()
+            self.task_id = rec.meta.get('task_id')
+            f_used = rec.f.copy()
+            self.feedforward = f_used
+            f = solver.update(rec.e, f_used).f
+            self.next_feedforward = f
+            rms.append(rec.rms_error)
+            if progress is not None:
+                progress(j, rec)
+        self.noilc_rms = (self.noilc_rms if keep else []) + rms
+        return rms
+
+    @staticmethod
+    def _check_record(rec):
+        if rec.meta.get('aborted'):
+            raise LearningError(f'trial {rec.meta.get("trial_id")} was aborted '
+                                '(tracking error beyond error_limit)')
+        if not np.all(np.isfinite(rec.signals)):
+            raise LearningError('the trial record has non-finite values')
+
+    def fit(self, backend_sample_time, gains):
+        """
+        Control-relevant fit on the last NOILC result (and the linear fit).
+
+        Returns
+        -------
+        WienerFit
+            The Wiener fit; the linear one is in ``self.linear``.
+
+        """
+        if self.feedforward is None:
+            raise LearningError('no NOILC result to fit: call run_ilc first')
+        sp, _ = self.model(backend_sample_time, gains)
+        self.linear = fit_linear(sp, self.feedforward, self.reference)
+        self.wiener = fit_wiener(sp, self.feedforward, self.reference,
+                                 grid_points=self.grid_points)
+        return self.wiener
+
+    def run_ilc_bf(self, backend, trials, mode='wiener', progress=None):
+        """
+        ILC-BF relearning of theta on the backend's current task.
+
+        Parameters
+        ----------
+        backend : object
+            Trial backend.
+        trials : int
+            Number of trials.
+        mode : str
+            ``wiener`` (phi fixed at the fitted value) or ``linear``.
+        progress : callable, optional
+            ``progress(index, theta, record)``.
+
+        Returns
+        -------
+        IlcBfResult
+            History and final theta.
+
+        """
+        fit = self.wiener if mode == 'wiener' else self.linear
+        if fit is None:
+            raise LearningError(f'no {mode} fit yet: call fit_wiener first')
+        sp, _ = self.model(backend.sample_time, backend.gains)
+        phi = fit.phi if mode == 'wiener' else math.inf
+        ff_mode = 'wiener' if math.isfinite(phi) else 'linear'
+        reference = {}
+
+        def runner(theta):
+            spec = FeedforwardSpec(ff_mode, theta=tuple(theta),
+                                   phi=phi if math.isfinite(phi) else 1.0)
+            rec = backend.run(spec)
+            self._check_record(rec)
+            reference.setdefault('r', rec.r.copy())
+            return rec
+
+        # The reference comes with the first record: learn from it.
+        first = runner(fit.theta)
+        result = run_ilc_bf(_Replay(first, runner), sp, first.r, fit.theta, trials, phi=phi,
+                            w_relative=self.ilc_bf_w_relative, progress=progress)
+        self.ilc_bf[mode] = result
+        return result
+
+
+class _Replay:
+    """Trial runner that returns a prerecorded first trial, then runs the rest."""
+
+    def __init__(self, first, runner):
+        self._first = first
+        self._runner = runner
+
+    def __call__(self, theta):
+        if self._first is not None:
+            rec, self._first = self._first, None
+            return rec
+        return self._runner(theta)
