@@ -1,0 +1,331 @@
+"""
+What the three nodes share: parameters from the core table, QoS, statistics, replies.
+
+Parameters are declared from :data:`wirebonder_ff.core.config.PARAMETERS` with
+descriptors (description and range) and validated in one on-set callback per
+node that refuses a whole request, with a reason naming the parameter, the value
+and the allowed range, before anything is applied.
+"""
+
+import json
+import math
+import time
+
+import numpy as np
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+import yaml
+
+from ..core.config import PARAMETERS, check_value
+
+__all__ = ['declare_from_table', 'parameter_values', 'ParameterGuard', 'servo_qos',
+           'record_qos', 'LoopStatistics', 'yaml_reply', 'stamp_to_ns', 'ns_to_stamp',
+           'run_node']
+
+_ALWAYS_READ_ONLY = {
+    'plant_simulator': {'mode', 'servo_rate_hz', 'mass', 'motor_constant', 'damping',
+                        'i_max', 'noise_std', 'encoder_resolution', 'flex_frequency_hz',
+                        'flex_damping', 'seed'},
+    'controller': {'mode', 'servo_rate_hz'},
+}
+
+
+def _descriptor(table, spec):
+    read_only = spec.name in _ALWAYS_READ_ONLY.get(table, ())
+    text = spec.description
+    if spec.choices:
+        text += f' ({" | ".join(spec.choices)})'
+    desc = ParameterDescriptor(description=text, read_only=read_only)
+    default = spec.default
+    if isinstance(default, bool) or isinstance(default, (str, list)):
+        if isinstance(default, list) and math.isfinite(spec.low):
+            desc.additional_constraints = f'each value in [{spec.low:g}, {spec.high:g}], ' \
+                f'at most {spec.max_length} values'
+        return desc
+    if isinstance(default, int):
+        desc.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high),
+                                           step=1)]
+    elif math.isfinite(spec.low) and math.isfinite(spec.high):
+        desc.floating_point_range = [FloatingPointRange(from_value=float(spec.low),
+                                                        to_value=float(spec.high), step=0.0)]
+    return desc
+
+
+def declare_from_table(node, table):
+    """
+    Declare every parameter of a node from the core table.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The node.
+    table : str
+        Key of :data:`PARAMETERS` (``plant_simulator``, ``controller``, ``ilc_learner``).
+
+    Returns
+    -------
+    dict
+        ``{name: value}`` after overrides from ``--params-file`` / ``-p``.
+
+    Raises
+    ------
+    ValueError
+        If an override is invalid (the node must not start with it).
+
+    """
+    values = {}
+    for spec in PARAMETERS[table]:
+        param = node.declare_parameter(spec.name, spec.default, _descriptor(table, spec))
+        values[spec.name] = check_value(table, spec.name, _plain(param.value))
+    return values
+
+
+def _plain(value):
+    if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
+        return [v for v in value]
+    return value
+
+
+def parameter_values(params):
+    """Return ``{name: plain value}`` of a list of rclpy Parameters."""
+    return {p.name: _plain(p.value) for p in params}
+
+
+class ParameterGuard:
+    """
+    The on-set callback of a node: validate a whole request, then hand it on.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The node.
+    table : str
+        Key of :data:`PARAMETERS`.
+    values : dict
+        The node's current values; updated in place on success.
+    check : callable, optional
+        ``check(candidate_values) -> None`` raising ValueError for cross-parameter
+        problems (e.g. a task that does not build).
+    applied : callable, optional
+        ``applied(changed_names)`` after a successful change.
+
+    """
+
+    def __init__(self, node, table, values, check=None, applied=None):
+        self.node = node
+        self.table = table
+        self.values = values
+        self.check = check
+        self.applied = applied
+        self._pending_changed = ()
+        node.add_on_set_parameters_callback(self._on_set)
+        node.add_post_set_parameters_callback(self._post_set)
+
+    def _on_set(self, params):
+        names = {spec.name for spec in PARAMETERS[self.table]}
+        candidate = dict(self.values)
+        try:
+            for p in params:
+                if p.name not in names:
+                    continue  # e.g. use_sim_time: rclpy's own
+                candidate[p.name] = check_value(self.table, p.name, _plain(p.value))
+            if self.check is not None:
+                self.check(candidate)
+        except ValueError as err:
+            self.node.get_logger().warning(f'parameter change refused: {err}')
+            return SetParametersResult(successful=False, reason=str(err))
+        self._candidate = candidate
+        self._pending_changed = tuple(p.name for p in params if p.name in names)
+        return SetParametersResult(successful=True)
+
+    def _post_set(self, params):
+        changed = self._pending_changed
+        if changed:
+            self.values.update({k: self._candidate[k] for k in changed})
+            if self.applied is not None:
+                self.applied(changed)
+        self._pending_changed = ()
+
+
+def servo_qos(mode):
+    """
+    QoS of ``encoder`` and ``current_command``.
+
+    Lockstep must not lose a sample (reliable, a short queue); realtime wants the
+    newest sample and no retransmission of stale ones (best effort, depth 1).
+    """
+    if mode == 'lockstep':
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
+                          reliability=ReliabilityPolicy.RELIABLE)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+def record_qos():
+    """QoS of whole-trial records: reliable, kept for a late-joining learner."""
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=4,
+                      reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+
+def stamp_to_ns(stamp):
+    """Return a builtin_interfaces/Time as integer nanoseconds."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def ns_to_stamp(stamp, t_ns):
+    """Write integer nanoseconds into a builtin_interfaces/Time in place."""
+    stamp.sec = t_ns // 1_000_000_000
+    stamp.nanosec = t_ns % 1_000_000_000
+
+
+class LoopStatistics:
+    """
+    Period and latency statistics of a servo loop in preallocated ring buffers.
+
+    Parameters
+    ----------
+    capacity : int
+        Number of recent samples kept for the percentiles.
+
+    """
+
+    def __init__(self, capacity=8192):
+        self._period = np.zeros(capacity)
+        self._latency = np.zeros(capacity)
+        self._n_period = 0
+        self._n_latency = 0
+        self._last = None
+        self.samples = 0
+        self.window_start = time.monotonic()
+        self.window_samples = 0
+
+    def tick(self, now):
+        """Record one loop iteration at monotonic time ``now`` [s]."""
+        if self._last is not None:
+            self._period[self._n_period % self._period.size] = now - self._last
+            self._n_period += 1
+        self._last = now
+        self.samples += 1
+        self.window_samples += 1
+
+    def latency(self, seconds):
+        """Record one latency (e.g. deadline to command arrival) [s]."""
+        self._latency[self._n_latency % self._latency.size] = seconds
+        self._n_latency += 1
+
+    def summary(self, nominal_period):
+        """
+        Return rate and jitter figures for diagnostics, and reset the rate window.
+
+        Parameters
+        ----------
+        nominal_period : float
+            The loop's nominal period [s].
+
+        Returns
+        -------
+        dict
+            ``rate_hz``, ``jitter_us_p50``, ``jitter_us_p99``, ``jitter_us_max``,
+            ``latency_us_p99`` (where available).
+
+        """
+        now = time.monotonic()
+        span = now - self.window_start
+        out = {'rate_hz': self.window_samples / span if span > 0 else 0.0,
+               'samples': self.samples}
+        self.window_start, self.window_samples = now, 0
+        n = min(self._n_period, self._period.size)
+        if n:
+            jitter = np.abs(self._period[:n] - nominal_period) * 1e6
+            out.update(jitter_us_p50=float(np.percentile(jitter, 50)),
+                       jitter_us_p99=float(np.percentile(jitter, 99)),
+                       jitter_us_max=float(np.max(jitter)))
+        n = min(self._n_latency, self._latency.size)
+        if n:
+            out['latency_us_p99'] = float(np.percentile(self._latency[:n], 99) * 1e6)
+        return out
+
+
+def yaml_reply(response, success, **fields):
+    """
+    Fill a std_srvs/Trigger response with a YAML message a person reads.
+
+    Parameters
+    ----------
+    response : std_srvs.srv.Trigger.Response
+        The response to fill.
+    success : bool
+        Whether the call did what it was asked.
+    **fields
+        Content of the message (numbers, strings, lists, dicts).
+
+    Returns
+    -------
+    std_srvs.srv.Trigger.Response
+        The response.
+
+    """
+    response.success = bool(success)
+    response.message = yaml.safe_dump(_jsonable(fields), sort_keys=False,
+                                      default_flow_style=None, width=100).rstrip()
+    return response
+
+
+def _jsonable(value):
+    return json.loads(json.dumps(value, default=_default))
+
+
+def _default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return str(value)
+
+
+def run_node(factory, args=None, threads=4):
+    """
+    Run one node with a multi-threaded executor until shutdown.
+
+    Parameters
+    ----------
+    factory : callable
+        Builds the node (after ``rclpy.init``).
+    args : list of str, optional
+        Command-line arguments (``--ros-args ...``).
+    threads : int
+        Executor threads.
+
+    Returns
+    -------
+    int
+        Exit code: 0 on a clean shutdown, 1 if the node could not start.
+
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        try:
+            node = factory()
+        except ValueError as err:
+            print(f'[ERROR] cannot start: {err}', flush=True)
+            return 1
+        executor = MultiThreadedExecutor(num_threads=threads)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.close() if hasattr(node, 'close') else None
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+    return 0

@@ -1,0 +1,311 @@
+"""
+controller: feedback plus feedforward at the servo rate; runs trials of the task.
+
+Wraps :class:`wirebonder_ff.core.simulation.ServoController`. For every
+``encoder`` sample it publishes the ``current_command`` stamped with the sample's
+t_k. Between trials it regulates at the last reference value (in ``lockstep`` it
+does not answer between trials, so simulated time stands still and a trial
+always starts from the state the previous one left).
+
+``~/start_trial`` (std_srvs/Trigger) starts one trial of the current task
+(``task.*``) with the current feedforward (``feedforward.*``); the reply (YAML)
+gives the trial id, and the whole trial is published on ``trial/record`` when it
+ends (std_msgs/Float64MultiArray, rows r, y, e, f, u [m, m, m, A, A];
+``layout.dim[0].label`` is a JSON object with the trial metadata). Parameter
+changes are validated when set and take effect at the next trial boundary,
+never in the middle of a trial. ``reference``, ``tracking_error`` and
+``feedforward`` (std_msgs/Float64) carry the trial samples live while
+``monitoring.publish`` is true.
+"""
+
+import json
+import math
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+import numpy as np
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
+from std_srvs.srv import Trigger
+
+from .common import (declare_from_table, LoopStatistics, ParameterGuard, record_qos,
+                     run_node, servo_qos, stamp_to_ns, yaml_reply)
+from ..core.config import gains_from, task_from
+from ..core.feedback import DiscreteFeedback
+from ..core.reference import task_reference
+from ..core.simulation import compute_feedforward, FeedforwardSpec, ServoController
+
+__all__ = ['ControllerNode', 'record_message', 'record_from_message', 'main']
+
+
+def _feedforward_spec(values):
+    return FeedforwardSpec(mode=values['feedforward.mode'],
+                           theta=tuple(values['feedforward.theta']),
+                           phi=values['feedforward.phi'],
+                           signal=tuple(values['feedforward.signal']))
+
+
+def _check(values):
+    """Cross-parameter checks: the task, gains and feedforward must build."""
+    task = task_from(values)
+    gains_from(values)
+    spec = _feedforward_spec(values)
+    if spec.mode == 'ilc':
+        n = len(task_reference(task, 1.0 / values['servo_rate_hz']))
+        if len(spec.signal) != n:
+            raise ValueError(f'feedforward.signal has {len(spec.signal)} samples but the '
+                             f'task has {n}; set the task first or a signal of that length')
+
+
+def record_message(record):
+    """
+    Encode a TrialRecord as std_msgs/Float64MultiArray.
+
+    Parameters
+    ----------
+    record : wirebonder_ff.core.simulation.TrialRecord
+        The trial.
+
+    Returns
+    -------
+    std_msgs.msg.Float64MultiArray
+        Rows r, y, e, f, u; metadata as JSON in ``layout.dim[0].label``.
+
+    """
+    signals = record.signals
+    msg = Float64MultiArray()
+    rows, n = signals.shape
+    msg.layout.dim = [MultiArrayDimension(label=json.dumps(record.meta), size=rows,
+                                          stride=rows * n),
+                      MultiArrayDimension(label='sample', size=n, stride=n)]
+    msg.data = np.ascontiguousarray(signals, dtype=float).ravel()
+    return msg
+
+
+def record_from_message(msg):
+    """
+    Decode and validate a ``trial/record`` message.
+
+    Returns
+    -------
+    wirebonder_ff.core.simulation.TrialRecord
+        The trial.
+
+    Raises
+    ------
+    ValueError
+        If the layout, the sizes or the metadata are not those of a trial record,
+        or a value is not finite.
+
+    """
+    from ..core.simulation import TrialRecord
+    dims = msg.layout.dim
+    if len(dims) != 2 or dims[0].size != 5:
+        raise ValueError('a trial record has 2 dimensions, the first of size 5')
+    try:
+        meta = json.loads(dims[0].label)
+    except json.JSONDecodeError as err:
+        raise ValueError(f'trial metadata is not JSON: {err}') from None
+    n = int(dims[1].size)
+    data = np.asarray(msg.data, dtype=float)
+    if n < 1 or data.size != 5 * n or meta.get('samples', n) < n:
+        raise ValueError(f'trial record has {data.size} values for 5 x {n} samples')
+    signals = data.reshape(5, n)
+    if not np.all(np.isfinite(signals)):
+        raise ValueError('trial record has non-finite values')
+    return TrialRecord(signals=signals, meta=meta)
+
+
+class ControllerNode(Node):
+    """The controller node (see the module docstring)."""
+
+    def __init__(self, name='controller', **kwargs):
+        super().__init__(name, **kwargs)
+        # Parameters.
+        self.values = declare_from_table(self, 'controller')
+        _check(self.values)
+        ParameterGuard(self, 'controller', self.values, check=_check,
+                       applied=self._on_applied)
+        self.mode = self.values['mode']
+        self.sample_time = 1.0 / self.values['servo_rate_hz']
+        self.period_ns = int(round(1e9 * self.sample_time))
+        self.servo = self._build_servo()
+        self._config_dirty = False
+        # State of the servo path (all callbacks below share one exclusive group).
+        self.trial_id = 0
+        self.trials_aborted = 0
+        self.last_stamp = -1
+        self.last_answered = -1
+        self.pending = None  # newest unanswered encoder sample (lockstep, idle)
+        self.out_of_order = 0
+        self.clipped_total = 0
+        self.stats = LoopStatistics()
+        self._records = []
+        # Publishers, subscriptions, services.
+        group = MutuallyExclusiveCallbackGroup()
+        qos = servo_qos(self.mode)
+        self.command_pub = self.create_publisher(JointState, 'current_command', qos)
+        self.record_pub = self.create_publisher(Float64MultiArray, 'trial/record',
+                                                record_qos())
+        self.monitor_pubs = [self.create_publisher(Float64, topic, 10)
+                             for topic in ('reference', 'tracking_error', 'feedforward')]
+        self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
+        self.create_subscription(JointState, 'encoder', self._on_encoder, qos,
+                                 callback_group=group)
+        self.create_service(Trigger, '~/start_trial', self._start_trial,
+                            callback_group=group)
+        self._record_gc = self.create_guard_condition(
+            self._publish_records, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_timer(self.values['diagnostics_period'], self._publish_diagnostics,
+                          callback_group=MutuallyExclusiveCallbackGroup())
+        self._command = JointState()
+        self._command.name = ['x']
+        self._monitor = [Float64(), Float64(), Float64()]
+        self.get_logger().info(f'controller ready: mode {self.mode}, '
+                               f'{self.values["servo_rate_hz"]:g} Hz, '
+                               f'u_max {self.values["u_max"]:g} A')
+
+    def _build_servo(self):
+        v = self.values
+        feedback = DiscreteFeedback.from_gains(gains_from(v), self.sample_time)
+        servo = ServoController(feedback, v['u_max'], v['error_limit'])
+        old = getattr(self, 'servo', None)
+        if old is not None:  # keep the loop state across a reconfiguration
+            servo.hold_position = old.hold_position
+            servo.last_command = old.last_command
+            servo.last_measurement = old.last_measurement
+            servo.rejected_total = old.rejected_total
+            if len(old.feedback.state) == len(feedback.state):
+                feedback.state = old.feedback.state
+        return servo
+
+    def _on_applied(self, changed):
+        if any(n.startswith('feedback.') or n in ('u_max', 'error_limit') for n in changed):
+            self._config_dirty = True  # rebuilt at the next trial boundary
+
+    # -- trials ---------------------------------------------------------------------
+    def _start_trial(self, request, response):
+        if self.servo.active:
+            return yaml_reply(response, False, error='a trial is running',
+                              trial_id=self.trial_id)
+        values = dict(self.values)  # the snapshot this trial runs with
+        try:
+            task = task_from(values)
+            r = task_reference(task, self.sample_time)
+            f, clipped = compute_feedforward(_feedforward_spec(values), r, self.sample_time)
+        except ValueError as err:
+            return yaml_reply(response, False, error=str(err))
+        if self._config_dirty:
+            self.servo = self._build_servo()
+            self._config_dirty = False
+        self.trial_id += 1
+        self.clipped_total += clipped
+        meta = {'trial_id': self.trial_id, 'task_id': task.task_id,
+                'feedforward': values['feedforward.mode'], 'clipped': clipped,
+                'theta': list(values['feedforward.theta']), 'phi': values['feedforward.phi']}
+        self.servo.begin_trial(r, f, meta)
+        self._trial_start = time.monotonic()
+        if self.pending is not None:  # lockstep: answer the sample the plant waits on
+            msg, self.pending = self.pending, None
+            self._on_encoder(msg)
+        return yaml_reply(response, True, trial_id=self.trial_id, task_id=task.task_id,
+                          samples=int(r.size), duration_s=float(r.size * self.sample_time),
+                          feedforward=values['feedforward.mode'], clipped=clipped)
+
+    # -- servo path -----------------------------------------------------------------
+    def _on_encoder(self, msg):
+        t_ns = stamp_to_ns(msg.header.stamp)
+        if t_ns <= self.last_stamp:
+            if t_ns == self.last_answered:  # duplicate (heartbeat): answer again
+                self._publish_command(t_ns, self.servo.last_command)
+            else:
+                self.out_of_order += 1
+            return
+        self.last_stamp = t_ns
+        servo = self.servo
+        if self.mode == 'lockstep' and not servo.active:
+            self.pending = msg  # time stands still until the next trial
+            self.last_stamp = t_ns - 1
+            return
+        y = msg.position[0] if len(msg.position) else math.nan
+        in_trial = servo.active
+        k = servo.sample_in_trial
+        u = servo.step(y)
+        self._publish_command(t_ns, u)
+        self.stats.tick(time.monotonic())
+        if in_trial:
+            if self.values['monitoring.publish'] and k < len(servo._r):
+                self._monitor_sample(k)
+            if not servo.active:
+                self._finish_trial()
+
+    def _publish_command(self, t_ns, u):
+        msg = self._command
+        msg.header.stamp.sec = t_ns // 1_000_000_000
+        msg.header.stamp.nanosec = t_ns % 1_000_000_000
+        msg.effort = [u]
+        self.command_pub.publish(msg)
+        self.last_answered = t_ns
+
+    def _monitor_sample(self, k):
+        r_k = self.servo._r[k]
+        e_k = self.servo._record[2, k] if self.servo._record is not None else 0.0
+        for pub, msg, value in zip(self.monitor_pubs, self._monitor,
+                                   (r_k, float(e_k), self.servo._f[k])):
+            msg.data = value
+            pub.publish(msg)
+
+    def _finish_trial(self):
+        record = self.servo.take_record()
+        if record is None:
+            return
+        record.meta['wall_seconds'] = time.monotonic() - self._trial_start
+        if record.meta.get('aborted'):
+            self.trials_aborted += 1
+            self.get_logger().error(
+                f'trial {record.meta["trial_id"]} aborted: tracking error beyond '
+                f'error_limit {self.values["error_limit"]:g} m; command ramped to zero')
+        self._records.append(record)
+        self._record_gc.trigger()  # publish outside the servo path
+
+    def _publish_records(self):
+        while self._records:
+            record = self._records.pop(0)
+            self.record_pub.publish(record_message(record))
+            self.get_logger().info(
+                f'trial {record.meta["trial_id"]} done: {record.meta["samples"]} samples, '
+                f'rms error {record.rms_error:.4g} m')
+
+    # -- diagnostics ----------------------------------------------------------------
+    def _publish_diagnostics(self):
+        s = self.stats.summary(self.sample_time)
+        level, message = DiagnosticStatus.OK, 'ok'
+        rejected = self.servo.rejected_total
+        if rejected or self.out_of_order:
+            level, message = DiagnosticStatus.WARN, 'rejected or out-of-order encoder samples'
+        if self.trials_aborted:
+            level, message = DiagnosticStatus.ERROR, 'a trial was aborted (error limit)'
+        values = dict(mode=self.mode, trials=self.trial_id, trial_active=self.servo.active,
+                      aborted_trials=self.trials_aborted, rejected_samples=rejected,
+                      out_of_order_samples=self.out_of_order,
+                      clipped_feedforward_samples=self.clipped_total,
+                      feedforward=self.values['feedforward.mode'], **s)
+        status = DiagnosticStatus(level=level, name=f'{self.get_name()}: servo loop',
+                                  message=message, hardware_id=self.get_namespace())
+        status.values = [KeyValue(key=k, value=f'{v:.6g}' if isinstance(v, float) else str(v))
+                         for k, v in values.items()]
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.status = [status]
+        self.diag_pub.publish(msg)
+
+
+def main(args=None):
+    """Run the controller node."""
+    return run_node(ControllerNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,200 @@
+"""
+plant_simulator: the simulated x-stage, publishing its encoder at the servo rate.
+
+Wraps :class:`wirebonder_ff.core.plant.HammersteinPlant`. Topics (relative names):
+``encoder`` (sensor_msgs/JointState, position[0] = y_k [m], header.stamp = t_k)
+out, ``current_command`` (sensor_msgs/JointState, effort[0] = u_k [A], stamp = the
+t_k it answers) in, ``clock`` (rosgraph_msgs/Clock, simulated time, lockstep with
+``publish_clock``) and ``diagnostics`` out.
+
+Modes (parameter ``mode``, fixed at start):
+
+- ``lockstep``: publish y_k, wait for the command stamped t_k, integrate to k + 1,
+  publish y_k+1. Deterministic: the same seed gives the same trials. While no
+  command comes, y_k is republished every ``heartbeat`` seconds (same stamp, same
+  value) so a late joiner or a lost message cannot stall the loop.
+- ``realtime``: a loop thread on absolute deadlines of a monotonic clock
+  (``next += Ts``, never a drifting timer) applies the newest command (zero-order
+  hold) at every sample; a sample whose command (stamped for the previous
+  sample) has not arrived by its deadline is counted late, and the previous
+  command is held.
+"""
+
+import math
+import threading
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState
+
+from .common import (declare_from_table, LoopStatistics, ns_to_stamp, ParameterGuard,
+                     run_node, servo_qos, stamp_to_ns)
+from ..core.config import Config, node_defaults
+from ..core.plant import HammersteinPlant
+
+__all__ = ['PlantSimulatorNode', 'main']
+
+
+class PlantSimulatorNode(Node):
+    """The plant simulator node (see the module docstring)."""
+
+    def __init__(self, name='plant_simulator', **kwargs):
+        super().__init__(name, **kwargs)
+        # Parameters.
+        self.values = declare_from_table(self, 'plant_simulator')
+        self.declare_parameter('heartbeat', 0.2)
+        ParameterGuard(self, 'plant_simulator', self.values)
+        params = Config({'plant_simulator': self.values,
+                         'controller': node_defaults('controller')}).plant
+        self.mode = self.values['mode']
+        self.plant = HammersteinPlant(params)
+        self.period_ns = int(round(1e9 / params.servo_rate_hz))
+        self.period = self.period_ns * 1e-9
+        # Counters.
+        self.stale_commands = 0
+        self.late_samples = 0
+        self.overruns = 0
+        self.nonfinite_commands = 0
+        self.stats = LoopStatistics()
+        self._lock = threading.Lock()
+        self._latest = None  # (stamp_ns, u, arrival monotonic) of the newest command
+        # Publishers / subscriptions.
+        servo = MutuallyExclusiveCallbackGroup()
+        qos = servo_qos(self.mode)
+        self.encoder_pub = self.create_publisher(JointState, 'encoder', qos)
+        self.clock_pub = self.create_publisher(Clock, 'clock', 10)
+        self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
+        self.create_subscription(JointState, 'current_command', self._on_command, qos,
+                                 callback_group=servo)
+        self._encoder = JointState()
+        self._encoder.name = ['x']
+        self._clock_msg = Clock()
+        self.create_timer(self.values['diagnostics_period'], self._publish_diagnostics,
+                          callback_group=MutuallyExclusiveCallbackGroup())
+        self._stop = threading.Event()
+        self._thread = None
+        if self.mode == 'lockstep':
+            self.create_timer(float(self.get_parameter('heartbeat').value), self._heartbeat,
+                              callback_group=servo)
+            self._last_publish = time.monotonic()
+            self._publish_sample()
+        else:
+            self._thread = threading.Thread(target=self._realtime_loop, daemon=True,
+                                            name='plant_realtime_loop')
+            self._thread.start()
+        self.get_logger().info(
+            f'plant_simulator ready: mode {self.mode}, {params.servo_rate_hz:g} Hz, '
+            f'm {params.mass:g} kg, Kf {params.motor_constant:g} N/A, '
+            f'i_max {params.i_max:g} A, noise {params.noise_std:g} m, seed {params.seed}')
+
+    # -- publishing -----------------------------------------------------------------
+    def _publish_sample(self):
+        t_ns = self.plant.sample * self.period_ns
+        msg = self._encoder
+        ns_to_stamp(msg.header.stamp, t_ns)
+        msg.position = [self.plant.measurement]
+        self.encoder_pub.publish(msg)
+        if self.mode == 'lockstep' and self.values['publish_clock']:
+            ns_to_stamp(self._clock_msg.clock, t_ns)
+            self.clock_pub.publish(self._clock_msg)
+
+    def _command_value(self, msg):
+        u = msg.effort[0] if len(msg.effort) else math.nan
+        if not math.isfinite(u):
+            self.nonfinite_commands += 1
+            u = 0.0
+        return u
+
+    # -- lockstep -------------------------------------------------------------------
+    def _on_command(self, msg):
+        t_ns = stamp_to_ns(msg.header.stamp)
+        if self.mode == 'realtime':
+            with self._lock:
+                self._latest = (t_ns, self._command_value(msg), time.monotonic())
+            return
+        expected = self.plant.sample * self.period_ns
+        if t_ns != expected:
+            self.stale_commands += 1  # a duplicate or an answer to an old sample
+            return
+        self.plant.advance(self._command_value(msg))
+        self.stats.tick(time.monotonic())
+        self._last_publish = time.monotonic()
+        self._publish_sample()
+
+    def _heartbeat(self):
+        if time.monotonic() - self._last_publish >= 0.5 * self.get_parameter(
+                'heartbeat').value:
+            self._last_publish = time.monotonic()
+            self._publish_sample()
+
+    # -- realtime -------------------------------------------------------------------
+    def _realtime_loop(self):
+        period = self.period
+        next_deadline = time.monotonic() + period
+        u_applied = 0.0
+        self._publish_sample()
+        while not self._stop.is_set():
+            remaining = next_deadline - time.monotonic()
+            if remaining > 3e-4:
+                time.sleep(remaining - 2.5e-4)
+            while time.monotonic() < next_deadline:
+                pass
+            now = time.monotonic()
+            self.stats.tick(now)
+            if now - next_deadline > 0.5 * period:
+                self.overruns += 1
+            wanted = self.plant.sample * self.period_ns
+            with self._lock:
+                latest = self._latest
+            if latest is not None and latest[0] == wanted:
+                u_applied = latest[1]
+                self.stats.latency(latest[2] - (next_deadline - period))
+            else:
+                self.late_samples += 1
+            self.plant.advance(u_applied)
+            self._publish_sample()
+            next_deadline += period
+            if now - next_deadline > 10 * period:  # far behind: resynchronise
+                next_deadline = now + period
+
+    # -- diagnostics ----------------------------------------------------------------
+    def _publish_diagnostics(self):
+        s = self.stats.summary(self.period)
+        samples = max(self.plant.sample, 1)
+        level = DiagnosticStatus.OK
+        message = 'ok'
+        if self.mode == 'realtime' and (self.late_samples + self.overruns) / samples > 0.005:
+            level, message = DiagnosticStatus.WARN, 'more than 0.5 % late or missed samples'
+        if self.plant.nonfinite_commands or self.nonfinite_commands:
+            level, message = DiagnosticStatus.WARN, 'non-finite commands treated as zero'
+        values = dict(mode=self.mode, sample=self.plant.sample,
+                      late_samples=self.late_samples, deadline_misses=self.overruns,
+                      miss_fraction=(self.late_samples + self.overruns) / samples,
+                      stale_commands=self.stale_commands,
+                      nonfinite_commands=self.nonfinite_commands, **s)
+        status = DiagnosticStatus(level=level, name=f'{self.get_name()}: servo loop',
+                                  message=message, hardware_id=self.get_namespace())
+        status.values = [KeyValue(key=k, value=f'{v:.6g}' if isinstance(v, float) else str(v))
+                         for k, v in values.items()]
+        msg = DiagnosticArray()
+        msg.header.stamp = self.get_clock().now().to_msg()
+        msg.status = [status]
+        self.diag_pub.publish(msg)
+
+    def close(self):
+        """Stop the realtime loop thread."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=1.0)
+
+
+def main(args=None):
+    """Run the plant simulator node."""
+    return run_node(PlantSimulatorNode, args)
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
