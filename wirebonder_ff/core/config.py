@@ -119,6 +119,8 @@ PARAMETERS = {
         _p('ilc_bf.w_relative', 1e-8, 'ILC-BF robustness weight (relative)', 0.0, 1e6),
         _p('fit.grid_points', 24, 'phi values in the global search of the fit', 2, 1000),
         _p('trial_timeout', 60.0, 'time allowed for one trial [s]', 0.1, 3600.0),
+        _p('state_dir', '', 'directory of the persisted learned state; empty = '
+           '~/.ros/wirebonder_ff/<namespace>/<node name>'),
     ),
     'reproduce': (
         _p('flexibility.distances',

@@ -17,14 +17,14 @@ import math
 
 import numpy as np
 
-from .ilc_bf import run_ilc_bf
+from .ilc_bf import IlcBfResult, run_ilc_bf
 from .noilc import NoilcSolver
 from .plant import HammersteinPlant
 from .reference import task_reference
 from .sensitivity import ProcessSensitivity
 from .simulation import ClosedLoop, FeedforwardSpec, ServoController
 from .feedback import DiscreteFeedback
-from .wiener import fit_linear, fit_wiener
+from .wiener import fit_linear, fit_wiener, WienerFit
 
 __all__ = ['LearningError', 'FeedforwardLearner', 'SimulationBackend']
 
@@ -105,6 +105,59 @@ class FeedforwardLearner:
         self.linear = None
         self.ilc_bf = {}
 
+    def state(self):
+        """
+        Return the learned state as ``(arrays, header)`` for :mod:`.persistence`.
+
+        Returns
+        -------
+        tuple
+            Arrays (signals [m] / [A]) and a JSON-serialisable header.
+
+        """
+        arrays = {'reference': self.reference, 'feedforward': self.feedforward,
+                  'next_feedforward': self.next_feedforward}
+        header = {'task_id': self.task_id, 'noilc_rms': list(self.noilc_rms),
+                  'wiener': self.wiener.as_dict() if self.wiener else None,
+                  'linear': self.linear.as_dict() if self.linear else None,
+                  'ilc_bf': {m: {'theta': [float(v) for v in r.theta], 'thetas': r.thetas,
+                                 'rms_error': r.rms_error,
+                                 'phi': r.phi if math.isfinite(r.phi) else None}
+                             for m, r in self.ilc_bf.items()}}
+        return arrays, header
+
+    def restore(self, arrays, header):
+        """
+        Load a state written by :meth:`state`.
+
+        Raises
+        ------
+        ValueError
+            If the pieces do not fit together (lengths, missing signals).
+
+        """
+        ref = arrays.get('reference')
+        for name in ('feedforward', 'next_feedforward'):
+            sig = arrays.get(name)
+            if sig is not None and (ref is None or sig.shape != ref.shape or sig.ndim != 1):
+                raise ValueError(f'state: {name} does not match the stored reference')
+        self.reset()
+        self.reference = ref
+        self.feedforward = arrays.get('feedforward')
+        self.next_feedforward = arrays.get('next_feedforward')
+        self.task_id = header.get('task_id')
+        self.noilc_rms = [float(v) for v in header.get('noilc_rms', [])]
+        if header.get('wiener'):
+            self.wiener = WienerFit.from_dict(header['wiener'])
+        if header.get('linear'):
+            self.linear = WienerFit.from_dict(header['linear'])
+        for mode, res in (header.get('ilc_bf') or {}).items():
+            phi = res.get('phi')
+            self.ilc_bf[mode] = IlcBfResult(theta=np.asarray(res['theta'], dtype=float),
+                                            thetas=res.get('thetas', []),
+                                            rms_error=res.get('rms_error', []),
+                                            phi=math.inf if phi is None else float(phi))
+
     def model(self, sample_time, gains, end_samples=0):
         """Return the (cached) SP_hat and NOILC solver for a controller."""
         key = (sample_time, gains, self.wf_relative, self.we, end_samples)
@@ -145,8 +198,8 @@ class FeedforwardLearner:
             f = self.next_feedforward
         rms = []
         for j in range(int(trials)):
-            spec = FeedforwardSpec('ilc', signal=() if f is None else tuple(f)) \
-                if f is not None else FeedforwardSpec('none')
+            spec = FeedforwardSpec('none') if f is None else \
+                FeedforwardSpec('ilc', signal=tuple(f))
             rec = backend.run(spec)
             self._check_record(rec)
             if self.reference is not None and self.task_id != rec.meta.get('task_id') \

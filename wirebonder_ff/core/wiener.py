@@ -240,6 +240,15 @@ class WienerFit:
                 'std': {k: float(v) for k, v in self.std.items()},
                 'clipped': int(self.clipped), 'seconds': float(self.seconds)}
 
+    @classmethod
+    def from_dict(cls, data):
+        """Rebuild a fit from :meth:`as_dict` output (``phi`` None is the linear fit)."""
+        phi = data.get('phi')
+        return cls(theta=np.asarray(data['theta'], dtype=float),
+                   phi=math.inf if phi is None else float(phi), cost=float(data['cost']),
+                   relative_cost=float(data['relative_cost']), std=dict(data.get('std', {})),
+                   clipped=int(data.get('clipped', 0)), seconds=float(data.get('seconds', 0)))
+
 
 def _validate_fit_data(sp, f_target, r):
     f_target = np.asarray(f_target, dtype=float)

@@ -12,7 +12,12 @@ that trial on ``trial/record``. Services (std_srvs/Trigger, replies in YAML):
   theta and phi to the controller (``feedforward.mode`` wiener).
 - ``~/run_ilc_bf``: ILC-BF relearning of theta (``ilc_bf.mode``: wiener with phi
   fixed at the fit, or linear); applies the final theta.
-- ``~/reset``: forget the learned signals and parameters.
+- ``~/reset``: forget the learned signals and parameters (the state file too).
+
+The learned state persists in ``state_dir`` (one file, written atomically after
+every trial and every fit), so ``fit_wiener`` works after a ``kill -9`` and a
+restart without new trials; a corrupt or foreign state file is reported, moved
+aside, and the node starts clean.
 
 Long calls run in their own executor thread (a reentrant callback group), so
 the node keeps answering parameters, diagnostics and a concurrent call (which
@@ -21,6 +26,8 @@ is refused: one learning call at a time); progress goes to the log and to
 """
 
 import math
+import os
+from pathlib import Path
 import threading
 import time
 
@@ -39,6 +46,7 @@ from .common import (declare_from_table, ParameterGuard, record_qos, run_node,
 from .controller import record_from_message
 from ..core.config import gains_from
 from ..core.learning import FeedforwardLearner, LearningError
+from ..core.persistence import clear_state, load_state, move_aside, save_state, StateError
 from ..core.plant import PlantParameters
 
 __all__ = ['ControllerBackend', 'IlcLearnerNode', 'main']
@@ -196,6 +204,8 @@ class IlcLearnerNode(Node):
         self._busy = threading.Lock()
         self.state = 'idle'
         self.last_error = ''
+        self.state_file = self._state_path()
+        self._load_state()
         self.progress_pub = self.create_publisher(String, '~/progress', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
         group = ReentrantCallbackGroup()
@@ -206,6 +216,36 @@ class IlcLearnerNode(Node):
         self.create_timer(1.0, self._publish_diagnostics,
                           callback_group=MutuallyExclusiveCallbackGroup())
         self.get_logger().info('ilc_learner ready')
+
+    def _state_path(self):
+        folder = self.values['state_dir']
+        if not folder:
+            ns = self.get_namespace().strip('/')
+            folder = os.path.join(os.path.expanduser('~'), '.ros', 'wirebonder_ff', ns,
+                                  self.get_name())
+        return Path(folder) / 'learner_state.npz'
+
+    def _load_state(self):
+        try:
+            loaded = load_state(self.state_file)
+            if loaded is not None:
+                self.learner.restore(*loaded)
+                self.get_logger().info(
+                    f'learned state loaded from {self.state_file}: '
+                    f'{len(self.learner.noilc_rms)} NOILC trials, '
+                    f'fit {"yes" if self.learner.wiener else "no"}')
+        except (StateError, ValueError, KeyError, TypeError) as err:
+            target = move_aside(self.state_file)
+            self.learner.reset()
+            self.last_error = f'state file refused and moved to {target}: {err}'
+            self.get_logger().error(self.last_error + '; starting clean')
+
+    def _save_state(self):
+        try:
+            save_state(self.state_file, *self.learner.state())
+        except OSError as err:
+            self.last_error = f'cannot save the learned state to {self.state_file}: {err}'
+            self.get_logger().error(self.last_error)
 
     def _nominal(self):
         v = self.values
@@ -256,8 +296,12 @@ class IlcLearnerNode(Node):
             self.get_logger().info(f'NOILC trial {j + 1}/{trials}: rms error '
                                    f'{rec.rms_error:.4g} m')
             self._progress('run_ilc', trial=j + 1, of=trials, rms_error=rec.rms_error)
+            self._save_state()
 
-        rms = self.learner.run_ilc(self.backend, trials, progress=progress)
+        try:
+            rms = self.learner.run_ilc(self.backend, trials, progress=progress)
+        finally:
+            self._save_state()
         return {'trials': trials, 'task_id': self.learner.task_id,
                 'rms_error': [float(f'{v:.6g}') for v in rms],
                 'peak_feedforward': float(abs(self.learner.feedforward).max())}
@@ -267,11 +311,13 @@ class IlcLearnerNode(Node):
             raise LearningError('no NOILC data yet: call run_ilc first')
         self.backend.refresh()
         fit = self.learner.fit(self.backend.sample_time, self.backend.gains)
+        self._save_state()
         self.backend.set_parameters({'feedforward.mode': 'wiener',
                                      'feedforward.theta': [float(v) for v in fit.theta],
                                      'feedforward.phi': float(fit.phi)})
         lin = self.learner.linear
-        return {'applied': True, 'wiener': fit.as_dict(), 'linear': lin.as_dict(),
+        return {'applied': True, 'wiener': {**fit.as_dict(), 'grid': fit.grid},
+                'linear': lin.as_dict(),
                 'phi_over_peak_noilc': fit.phi / float(abs(self.learner.feedforward).max())}
 
     def _run_ilc_bf(self):
@@ -286,6 +332,7 @@ class IlcLearnerNode(Node):
                            theta=[float(t) for t in theta])
 
         result = self.learner.run_ilc_bf(self.backend, trials, mode, progress=progress)
+        self._save_state()
         ff = {'feedforward.mode': 'wiener' if mode == 'wiener' else 'linear',
               'feedforward.theta': [float(v) for v in result.theta]}
         if mode == 'wiener':
@@ -299,7 +346,8 @@ class IlcLearnerNode(Node):
 
     def _reset(self):
         self.learner.reset()
-        return {'reset': True}
+        clear_state(self.state_file)
+        return {'reset': True, 'state_file': str(self.state_file)}
 
     def _publish_diagnostics(self):
         lr = self.learner
