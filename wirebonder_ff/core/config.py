@@ -113,6 +113,10 @@ PARAMETERS = {
         _p('ilc.wf_relative', 1e-6, 'robustness weight relative to we max|SP_hat|^2',
            1e-12, 1e6),
         _p('ilc.we', 1.0, 'error weight', 1e-12, 1e12),
+        _p('ilc.max_bad_fraction', 0.01, 'trials with more rejected or lost samples are not '
+           'learned from [-]', 0.0, 1.0),
+        _p('ilc.divergence_factor', 2.0, 'rms growth over the best trial that triggers a '
+           'rollback [-]', 1.0, 1e6),
         _p('ilc_bf.trials', 6, 'ILC-BF trials per run_ilc_bf call', 1, 1000),
         _p('ilc_bf.mode', 'wiener', 'wiener (phi fixed at the fit) or linear',
            choices=('wiener', 'linear')),

@@ -81,12 +81,23 @@ class FeedforwardLearner:
         Global-search size of the fit.
     ilc_bf_w_relative : float
         ILC-BF robustness weight.
+    max_bad_fraction : float
+        Trials with more rejected or lost samples than this are not learned from.
+    divergence_factor : float
+        Rms growth over the best trial that counts as divergence.
+    max_rollbacks : int
+        Rollbacks allowed in one run_ilc call.
 
     """
 
-    def __init__(self, nominal_model, wf_relative=1e-4, we=1.0, grid_points=24,
-                 ilc_bf_w_relative=1e-8):
+    def __init__(self, nominal_model, wf_relative=1e-6, we=1.0, grid_points=24,
+                 ilc_bf_w_relative=1e-8, max_bad_fraction=0.01, divergence_factor=2.0,
+                 max_rollbacks=3):
         self.nominal_model = nominal_model
+        self.max_bad_fraction = max_bad_fraction
+        self.divergence_factor = divergence_factor
+        self.max_rollbacks = max_rollbacks
+        self.events = []
         self.wf_relative = wf_relative
         self.we = we
         self.grid_points = grid_points
@@ -173,7 +184,14 @@ class FeedforwardLearner:
 
     def run_ilc(self, backend, trials, progress=None, keep=False):
         """
-        NOILC trials on the backend's current task.
+        NOILC trials on the backend's current task, with a divergence guard.
+
+        A trial whose fraction of rejected or lost samples exceeds
+        ``max_bad_fraction`` is not learned from (its f is run again). When the
+        rms error grows beyond ``divergence_factor`` times the best so far, f is
+        rolled back to the best one and wf_relative raised tenfold for the rest
+        of the call; after ``max_rollbacks`` rollbacks the call stops with a
+        LearningError, keeping the best f. What happened is in ``self.events``.
 
         Parameters
         ----------
@@ -193,35 +211,62 @@ class FeedforwardLearner:
 
         """
         sp, solver = self.model(backend.sample_time, backend.gains, backend.settle_samples)
-        f = None
-        if keep and self.next_feedforward is not None:
-            f = self.next_feedforward
-        rms = []
+        f = self.next_feedforward if keep else None
+        rms, self.events = [], []
+        best = (math.inf, None)
+        rollbacks = skipped = 0
         for j in range(int(trials)):
             spec = FeedforwardSpec('none') if f is None else \
                 FeedforwardSpec('ilc', signal=tuple(f))
             rec = backend.run(spec)
             self._check_record(rec)
-            if self.reference is not None and self.task_id != rec.meta.get('task_id') \
+            if self.task_id is not None and self.task_id != rec.meta.get('task_id') \
                     and (keep or j > 0):
                 raise LearningError('the task changed during NOILC')
-            self.reference = rec.r.copy()
-            self.task_id = rec.meta.get('task_id')
-            f_used = rec.f.copy()
-            self.feedforward = f_used
-            f = solver.update(rec.e, f_used).f
-            self.next_feedforward = f
             rms.append(rec.rms_error)
             if progress is not None:
                 progress(j, rec)
+            bad = (rec.meta.get('rejected', 0) + rec.meta.get('lost', 0)) / rec.r.size
+            if bad > self.max_bad_fraction:
+                skipped += 1
+                self.events.append(f'trial {j + 1}: {100 * bad:.2g} % rejected or lost '
+                                   'samples; not learned from')
+                if skipped >= 3:
+                    raise LearningError(f'{skipped} consecutive trials with more than '
+                                        f'{100 * self.max_bad_fraction:g} % bad samples')
+                continue
+            skipped = 0
+            self.reference = rec.r.copy()
+            self.task_id = rec.meta.get('task_id')
+            self.feedforward = rec.f.copy()
+            if rec.rms_error < best[0]:
+                best = (rec.rms_error, rec.f.copy())
+            elif rec.rms_error > self.divergence_factor * best[0]:
+                rollbacks += 1
+                self.feedforward = best[1]
+                self.next_feedforward = f = best[1]
+                if rollbacks > self.max_rollbacks:
+                    self.noilc_rms = rms
+                    raise LearningError(
+                        f'NOILC diverges (rms {rec.rms_error:.3g} m > '
+                        f'{self.divergence_factor:g} x best {best[0]:.3g} m after '
+                        f'{rollbacks - 1} rollbacks); kept the best f; check the nominal '
+                        'model or raise ilc.wf_relative')
+                wf = solver.wf_relative * 10.0
+                self.events.append(f'trial {j + 1}: rms {rec.rms_error:.3g} m > '
+                                   f'{self.divergence_factor:g} x best {best[0]:.3g} m: rolled '
+                                   f'back to the best f, wf_relative raised to {wf:.3g}')
+                solver = NoilcSolver(sp, wf, self.we, end_samples=backend.settle_samples)
+                continue
+            f = solver.update(rec.e, rec.f).f
+            self.next_feedforward = f
         self.noilc_rms = (self.noilc_rms if keep else []) + rms
         return rms
 
-    @staticmethod
-    def _check_record(rec):
+    def _check_record(self, rec):
         if rec.meta.get('aborted'):
-            raise LearningError(f'trial {rec.meta.get("trial_id")} was aborted '
-                                '(tracking error beyond error_limit)')
+            raise LearningError(f'trial {rec.meta.get("trial_id")} was aborted: '
+                                f'{rec.meta.get("abort_reason", "error limit")}')
         if not np.all(np.isfinite(rec.signals)):
             raise LearningError('the trial record has non-finite values')
 

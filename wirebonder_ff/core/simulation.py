@@ -108,8 +108,9 @@ class TrialRecord:
         ``[r, y, e, f, u]`` [m, m, m, A, A].
     meta : dict
         ``trial_id``, ``task_id``, ``samples``, ``rejected`` (bad encoder samples),
-        ``late`` (samples answered late, realtime), ``aborted``, ``clipped``,
-        ``saturated`` (samples at u_max).
+        ``lost`` (encoder samples that never arrived, realtime), ``aborted``
+        (error limit or stall; ``abort_reason``), ``clipped`` (feedforward samples
+        at the atanh domain guard), ``saturated`` (samples at u_max).
 
     """
 
@@ -214,7 +215,7 @@ class ServoController:
         self._record[0] = r
         self._record[3] = f
         self._meta = dict(meta or {})
-        self._meta.update(samples=int(r.size), rejected=0, late=0, aborted=False,
+        self._meta.update(samples=int(r.size), rejected=0, lost=0, aborted=False,
                           saturated=0)
 
     def _limit(self, u):
@@ -279,7 +280,21 @@ class ServoController:
             self._abort(u)
         return u
 
+    def count_lost(self, n):
+        """Count encoder samples of the running trial that never arrived."""
+        if self._k < self._n:
+            self._meta['lost'] += int(n)
+
+    def stall(self):
+        """End the running trial now: its encoder samples stopped coming."""
+        if self.active:
+            self._meta['abort_reason'] = 'stalled: no encoder samples'
+            self._abort(self.last_command)
+            self._ramp = 0
+            self.last_command = 0.0
+
     def _abort(self, u):
+        self._meta.setdefault('abort_reason', 'tracking error beyond error_limit')
         self._meta['aborted'] = True
         self._meta['samples_run'] = self._k
         self._n = self._k

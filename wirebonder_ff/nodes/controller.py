@@ -143,6 +143,7 @@ class ControllerNode(Node):
         self.clipped_total = 0
         self.stats = LoopStatistics()
         self._records = []
+        self._last_sample_time = time.monotonic()
         # Publishers, subscriptions, services.
         group = MutuallyExclusiveCallbackGroup()
         qos = servo_qos(self.mode)
@@ -156,6 +157,8 @@ class ControllerNode(Node):
                                  callback_group=group)
         self.create_service(Trigger, '~/start_trial', self._start_trial,
                             callback_group=group)
+        self.declare_parameter('stall_timeout', 2.0)
+        self.create_timer(0.25, self._watchdog, callback_group=group)
         self._record_gc = self.create_guard_condition(
             self._publish_records, callback_group=MutuallyExclusiveCallbackGroup())
         self.create_timer(self.values['diagnostics_period'], self._publish_diagnostics,
@@ -223,8 +226,11 @@ class ControllerNode(Node):
             else:
                 self.out_of_order += 1
             return
-        self.last_stamp = t_ns
+        previous, self.last_stamp = self.last_stamp, t_ns
         servo = self.servo
+        self._last_sample_time = time.monotonic()
+        if servo.active and previous >= 0 and t_ns - previous > self.period_ns:
+            servo.count_lost((t_ns - previous) // self.period_ns - 1)
         if self.mode == 'lockstep' and not servo.active:
             self.pending = msg  # time stands still until the next trial
             self.last_stamp = t_ns - 1
@@ -240,6 +246,17 @@ class ControllerNode(Node):
                 self._monitor_sample(k)
             if not servo.active:
                 self._finish_trial()
+
+    def _watchdog(self):
+        """Abort a trial whose encoder samples stopped coming (plant gone or stalled)."""
+        if not self.servo.active:
+            return
+        silent = time.monotonic() - self._last_sample_time
+        if silent > float(self.get_parameter('stall_timeout').value):
+            self.servo.stall()
+            self.get_logger().error(f'trial {self.trial_id} aborted: no encoder sample for '
+                                    f'{silent:.2f} s')
+            self._finish_trial()
 
     def _publish_command(self, t_ns, u):
         msg = self._command

@@ -196,9 +196,10 @@ class IlcLearnerNode(Node):
         self.values = declare_from_table(self, 'ilc_learner')
         self.declare_parameter('controller_name', 'controller')
         ParameterGuard(self, 'ilc_learner', self.values, applied=self._on_applied)
-        self.learner = FeedforwardLearner(self._nominal(), self.values['ilc.wf_relative'],
-                                          self.values['ilc.we'], self.values['fit.grid_points'],
-                                          self.values['ilc_bf.w_relative'])
+        v = self.values
+        self.learner = FeedforwardLearner(self._nominal(), v['ilc.wf_relative'], v['ilc.we'],
+                                          v['fit.grid_points'], v['ilc_bf.w_relative'],
+                                          v['ilc.max_bad_fraction'], v['ilc.divergence_factor'])
         self.backend = ControllerBackend(self, self.get_parameter('controller_name').value,
                                          lambda: self.values['trial_timeout'])
         self._busy = threading.Lock()
@@ -259,6 +260,8 @@ class IlcLearnerNode(Node):
         lr.nominal_model = self._nominal()
         lr.wf_relative, lr.we = v['ilc.wf_relative'], v['ilc.we']
         lr.grid_points, lr.ilc_bf_w_relative = v['fit.grid_points'], v['ilc_bf.w_relative']
+        lr.max_bad_fraction = v['ilc.max_bad_fraction']
+        lr.divergence_factor = v['ilc.divergence_factor']
         lr._models = {}
 
     def _guarded(self, service, handler):
@@ -302,8 +305,10 @@ class IlcLearnerNode(Node):
             rms = self.learner.run_ilc(self.backend, trials, progress=progress)
         finally:
             self._save_state()
+        for event in self.learner.events:
+            self.get_logger().warning(event)
         return {'trials': trials, 'task_id': self.learner.task_id,
-                'rms_error': [float(f'{v:.6g}') for v in rms],
+                'rms_error': [float(f'{v:.6g}') for v in rms], 'events': self.learner.events,
                 'peak_feedforward': float(abs(self.learner.feedforward).max())}
 
     def _fit_wiener(self):
