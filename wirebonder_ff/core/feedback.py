@@ -157,7 +157,7 @@ class DiscreteFeedback:
 
     @property
     def state(self):
-        """Return a copy of the internal state (direct form II transposed delays)."""
+        """Return a copy of the direct-form-II-transposed delays."""
         return list(self._z)
 
     @state.setter

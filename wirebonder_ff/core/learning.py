@@ -13,6 +13,7 @@ The offline core uses :class:`SimulationBackend`; the ``ilc_learner`` node uses
 a backend that runs trials through the controller's services and topics.
 """
 
+from dataclasses import replace
 import math
 
 import numpy as np
@@ -169,18 +170,24 @@ class FeedforwardLearner:
                                             rms_error=res.get('rms_error', []),
                                             phi=math.inf if phi is None else float(phi))
 
+    def process_sensitivity(self, sample_time, gains):
+        """Return the (cached) SP_hat of the nominal model with a controller."""
+        key = ('sp', self.nominal_model, sample_time, gains)
+        if key not in self._models:
+            nominal = replace(self.nominal_model, servo_rate_hz=1.0 / sample_time)
+            self._models = {k: v for k, v in self._models.items() if k[0] != 'sp'}
+            self._models[key] = ProcessSensitivity.from_models(nominal, gains)
+        return self._models[key]
+
     def model(self, sample_time, gains, end_samples=0):
         """Return the (cached) SP_hat and NOILC solver for a controller."""
-        key = (sample_time, gains, self.wf_relative, self.we, end_samples)
+        sp = self.process_sensitivity(sample_time, gains)
+        key = ('noilc', id(sp), self.wf_relative, self.we, end_samples)
         if key not in self._models:
-            nominal = self.nominal_model
-            if nominal.sample_time != sample_time:
-                from dataclasses import replace
-                nominal = replace(nominal, servo_rate_hz=1.0 / sample_time)
-            sp = ProcessSensitivity.from_models(nominal, gains)
-            self._models = {key: (sp, NoilcSolver(sp, self.wf_relative, self.we,
-                                                  end_samples=end_samples))}
-        return self._models[key]
+            self._models = {k: v for k, v in self._models.items() if k[0] != 'noilc'}
+            self._models[key] = NoilcSolver(sp, self.wf_relative, self.we,
+                                            end_samples=end_samples)
+        return sp, self._models[key]
 
     def run_ilc(self, backend, trials, progress=None, keep=False):
         """
@@ -282,7 +289,7 @@ class FeedforwardLearner:
         """
         if self.feedforward is None:
             raise LearningError('no NOILC result to fit: call run_ilc first')
-        sp, _ = self.model(backend_sample_time, gains)
+        sp = self.process_sensitivity(backend_sample_time, gains)
         self.linear = fit_linear(sp, self.feedforward, self.reference)
         self.wiener = fit_wiener(sp, self.feedforward, self.reference,
                                  grid_points=self.grid_points)
@@ -312,7 +319,7 @@ class FeedforwardLearner:
         fit = self.wiener if mode == 'wiener' else self.linear
         if fit is None:
             raise LearningError(f'no {mode} fit yet: call fit_wiener first')
-        sp, _ = self.model(backend.sample_time, backend.gains)
+        sp = self.process_sensitivity(backend.sample_time, backend.gains)
         phi = fit.phi if mode == 'wiener' else math.inf
         ff_mode = 'wiener' if math.isfinite(phi) else 'linear'
         reference = {}

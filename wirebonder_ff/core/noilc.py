@@ -144,7 +144,7 @@ class NoilcSolver:
         p = c.T @ c + a.T @ p @ (a - b @ k) - (c.T @ d) @ k
         return 0.5 * (p + p.T), k[0], r
 
-    def _riccati_tail(self, tol, block=65536, max_length=50_000_000):
+    def _riccati_tail(self, tol, block=4096, max_length=50_000_000):
         """
         Time-varying gains from the end of the trial until they are stationary.
 
@@ -189,6 +189,7 @@ class NoilcSolver:
                 del rs[self.end_samples + start + last + 1:]
                 break
             start += block
+            block = min(2 * block, 262144)
             if start > max_length:
                 raise RuntimeError('the Riccati recursion did not reach its stationary gain')
         self._tail_k = np.array(gains)                      # (L, n)

@@ -62,7 +62,7 @@ class FeedforwardSpec:
 
 def compute_feedforward(spec, r, sample_time):
     """
-    The feedforward signal of a trial.
+    Compute the feedforward signal of a trial.
 
     Parameters
     ----------
@@ -179,7 +179,7 @@ class ServoController:
 
     @property
     def active(self):
-        """True while a trial (or its abort ramp) is running."""
+        """Tell whether a trial (or its abort ramp) is running."""
         return self._k < self._n or self._ramp > 0
 
     @property
@@ -304,7 +304,7 @@ class ServoController:
 
     def take_record(self):
         """
-        The record of the finished trial (truncated if it was aborted).
+        Hand over the record of the finished trial (truncated if it was aborted).
 
         Returns
         -------

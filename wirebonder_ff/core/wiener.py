@@ -170,7 +170,7 @@ def control_relevant_cost(sp, f_target, f):
 
 
 def _h_mu(x, mu, margin):
-    """h and its derivatives in the mu = 1/phi^2 parameterisation."""
+    """Evaluate h and its derivatives in the mu = 1/phi^2 parameterisation."""
     if mu <= 0.0:
         return x.copy(), np.ones_like(x), x ** 3 / 3.0, 0
     kappa = math.sqrt(mu)

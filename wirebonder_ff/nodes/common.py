@@ -150,7 +150,7 @@ class ParameterGuard:
 
 def servo_qos(mode):
     """
-    QoS of ``encoder`` and ``current_command``.
+    Return the QoS of ``encoder`` and ``current_command``.
 
     Lockstep must not lose a sample (reliable, a short queue); realtime wants the
     newest sample and no retransmission of stale ones (best effort, depth 1).
@@ -163,7 +163,7 @@ def servo_qos(mode):
 
 
 def record_qos():
-    """QoS of whole-trial records: reliable, kept for a late-joining learner."""
+    """Return the QoS of trial records: reliable, kept for a late-joining learner."""
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=4,
                       reliability=ReliabilityPolicy.RELIABLE,
                       durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -211,7 +211,7 @@ class LoopStatistics:
         self.window_samples += 1
 
     def latency(self, seconds):
-        """Record one latency (e.g. deadline to command arrival) [s]."""
+        """Record one latency [s], e.g. from a deadline to the command's arrival."""
         self._latency[self._n_latency % self._latency.size] = seconds
         self._n_latency += 1
 

@@ -308,7 +308,7 @@ class IlcLearnerNode(Node):
         for event in self.learner.events:
             self.get_logger().warning(event)
         return {'trials': trials, 'task_id': self.learner.task_id,
-                'rms_error': [float(f'{v:.6g}') for v in rms], 'events': self.learner.events,
+                'rms_error': [float(f'{v:.9g}') for v in rms], 'events': self.learner.events,
                 'peak_feedforward': float(abs(self.learner.feedforward).max())}
 
     def _fit_wiener(self):
@@ -346,7 +346,7 @@ class IlcLearnerNode(Node):
         return {'mode': mode, 'task_id': self.backend.task_id,
                 'theta': [float(v) for v in result.theta],
                 'phi': float(result.phi) if math.isfinite(result.phi) else None,
-                'thetas': result.thetas, 'rms_error': [float(f'{v:.6g}')
+                'thetas': result.thetas, 'rms_error': [float(f'{v:.9g}')
                                                        for v in result.rms_error]}
 
     def _reset(self):

@@ -1,0 +1,699 @@
+"""
+The paper's experiment end to end (paper section 4, DESIGN sections 1 and 4).
+
+``python -m wirebonder_ff.reproduce --config FILE --output DIR [--offline] [--quiet]``
+
+Steps of :func:`run_experiment`:
+
+1. NOILC on the training task (``ilc.trials`` trials) and the noise floor, the rms
+   of the noise-induced error ``S v`` of the simulated machine;
+2. the control-relevant Wiener fit and the linear fit on the last NOILC result,
+   compared with the simulated truth (``phi = i_max``, ``theta2 = m / Kf``);
+3. one trial each with the fitted linear and Wiener feedforward on the training
+   task (paper Fig. 4);
+4. the cost landscape over (phi, theta2) at the optimal theta1 (paper Fig. 6);
+5. task flexibility: ILC-BF relearns theta per single-move reference, linear and
+   Wiener (phi fixed), and the spread of theta2 across references (paper Fig. 7);
+6. extrapolation: one trial per unseen reference with each fitted feedforward.
+
+It writes ``results.json``, ``signals.npz`` (the Fig. 4 signals), the four
+figures of :mod:`wirebonder_ff.figures` and ``report.md`` to the output directory.
+
+Driver protocol
+---------------
+:func:`run_experiment` runs trials only through a *driver*: an object with
+
+``mode`` : str
+    ``'offline'`` or ``'nodes'``, recorded in the results.
+``set_task(task)``
+    Select the :class:`~wirebonder_ff.core.reference.TaskSpec` of the next trials.
+``noilc(trials) -> dict``
+    Run ``trials`` NOILC trials on the current task from zero feedforward:
+    ``rms_error`` (list, m), ``records`` (TrialRecord of every trial, at least the
+    first and the last), ``feedforward`` (f of the last trial, A), ``reference``
+    (r, m).
+``fit() -> dict``
+    Control-relevant fit on the last NOILC result: ``wiener`` and ``linear``, each
+    ``WienerFit.as_dict()`` plus ``grid`` (``WienerFit.grid``).
+``ilc_bf(mode, trials) -> dict``
+    ILC-BF on the current task, ``mode`` ``'linear'`` or ``'wiener'`` (phi fixed at
+    the fit), from the fitted theta: ``theta`` (final), ``thetas`` (per trial),
+    ``rms_error`` (per trial, m).
+``trial(spec) -> TrialRecord``
+    One trial of the current task with a
+    :class:`~wirebonder_ff.core.simulation.FeedforwardSpec`.
+``close()``
+    Release the machine (processes, nodes).
+
+:class:`OfflineDriver` runs the core simulation in this process (``--offline``);
+``wirebonder_ff.node_driver.NodeSetDriver`` drives the node set through its
+services and topics. Everything else :func:`run_experiment` computes needs no
+trial: ``SP_hat`` from the nominal model, the cost landscape, and the noise
+floor, which is a property of the simulated machine and always computed by the
+core (:func:`noise_floor_rms`).
+
+Exit codes of :func:`main`: 0 when the experiment ran (targets met or not),
+1 when it failed on the way (the message says why), 2 for bad arguments or a
+bad configuration.
+"""
+
+import argparse
+from collections import namedtuple
+import json
+import math
+from pathlib import Path
+import sys
+import time
+
+import numpy as np
+
+from . import __version__
+from .core.config import Config, load_config
+from .core.learning import FeedforwardLearner, SimulationBackend
+from .core.reference import TaskSpec
+from .core.sensitivity import ProcessSensitivity
+from .core.simulation import FeedforwardSpec
+from .core.wiener import cost_landscape, feedforward_basis
+from .figures import FIGURES, make_figures
+
+__all__ = ['OfflineDriver', 'noise_floor_rms', 'run_experiment', 'target_rows',
+           'write_results', 'write_report', 'main']
+
+#: NOILC target: rms error within FLOOR_TRIALS updates <= FLOOR_FACTOR x noise floor.
+FLOOR_FACTOR = 1.5
+FLOOR_TRIALS = 10
+#: Seed offset of the plant that measures the noise floor (independent noise).
+FLOOR_SEED_OFFSET = 1000
+#: Landscape ranges relative to the optimum: phi (log spaced) and theta2.
+LANDSCAPE_PHI = (0.5, 3.0)
+LANDSCAPE_THETA2 = (0.9, 1.1)
+
+
+def _silent(*_args, **_kwargs):
+    """Discard a progress message."""
+
+
+class DriverUnavailable(RuntimeError):
+    """The requested driver cannot be created (the message says why)."""
+
+
+class OfflineDriver:
+    """
+    The driver protocol on the core simulation, in this process.
+
+    Parameters
+    ----------
+    config : wirebonder_ff.core.config.Config
+        Plant, controller, task and learner parameters.
+    progress : callable, optional
+        ``progress(message)`` after every trial.
+
+    """
+
+    mode = 'offline'
+
+    def __init__(self, config, progress=None):
+        learner = config['ilc_learner']
+        self.backend = SimulationBackend(config)
+        self.learner = FeedforwardLearner(config.nominal_model, learner['ilc.wf_relative'],
+                                          learner['ilc.we'], learner['fit.grid_points'],
+                                          learner['ilc_bf.w_relative'])
+        self._progress = progress or _silent
+
+    def set_task(self, task):
+        """Select the task of the next trials."""
+        self.backend.set_task(task)
+
+    def noilc(self, trials):
+        """Run NOILC trials on the current task (see the module docstring)."""
+        records = []
+
+        def on_trial(j, rec):
+            records.append(rec)
+            self._progress(f'  NOILC trial {j + 1}/{trials}: rms error {rec.rms_error:.3e} m')
+
+        rms = self.learner.run_ilc(self.backend, trials, progress=on_trial)
+        return {'rms_error': [float(v) for v in rms], 'records': records,
+                'feedforward': self.learner.feedforward.copy(),
+                'reference': self.learner.reference.copy()}
+
+    def fit(self):
+        """Fit the Wiener and the linear feedforward on the last NOILC result."""
+        wiener = self.learner.fit(self.backend.sample_time, self.backend.gains)
+        return {name: {**fit.as_dict(), 'grid': fit.grid}
+                for name, fit in (('wiener', wiener), ('linear', self.learner.linear))}
+
+    def ilc_bf(self, mode, trials):
+        """Relearn theta with ILC-BF on the current task (see the module docstring)."""
+        def on_trial(j, theta, rec):
+            self._progress(f'  ILC-BF {mode} trial {j + 1}/{trials}: theta2 {theta[1]:.6g} '
+                           f'A s^2/m, rms error {rec.rms_error:.3e} m')
+
+        result = self.learner.run_ilc_bf(self.backend, trials, mode, progress=on_trial)
+        return {'theta': [float(v) for v in result.theta], 'thetas': result.thetas,
+                'rms_error': [float(v) for v in result.rms_error]}
+
+    def trial(self, spec):
+        """Run one trial of the current task with feedforward ``spec``."""
+        return self.backend.run(spec)
+
+    def close(self):
+        """Release nothing: the simulation lives in this process."""
+
+
+def noise_floor_rms(config, samples):
+    """
+    Measure the rms of the noise-induced error ``S v`` of the simulated machine.
+
+    A fresh closed loop with the same plant and controller but an independent noise
+    seed (``seed + 1000``) runs ``r = 0``, ``f = 0`` for ``samples`` samples; its
+    error is ``-S v`` plus the encoder quantisation. This is a property of the
+    simulated machine, computed by the core in every mode.
+
+    Parameters
+    ----------
+    config : wirebonder_ff.core.config.Config
+        The configuration.
+    samples : int
+        Trial length N [samples] (that of the training task).
+
+    Returns
+    -------
+    float
+        Rms of the noise-induced error [m].
+
+    """
+    values = {node: dict(params) for node, params in config.values.items()}
+    values['plant_simulator']['seed'] = config.plant.seed + FLOOR_SEED_OFFSET
+    backend = SimulationBackend(Config(values))
+    return backend.loop.run(np.zeros(int(samples)), FeedforwardSpec('none')).rms_error
+
+
+def _ratio(num, den):
+    """Return ``num / den``, or None when either is missing or the ratio is not finite."""
+    if num is None or den is None or den == 0.0:
+        return None
+    value = num / den
+    return float(value) if math.isfinite(value) else None
+
+
+def _relative_error(value, truth):
+    """Return ``value / truth - 1``, or None when the value is missing."""
+    ratio = _ratio(value, truth)
+    return None if ratio is None else ratio - 1.0
+
+
+def _spread(values):
+    """Return ``(max - min) / mean`` of a list of values [-]."""
+    values = np.asarray(values, dtype=float)
+    return _ratio(float(np.ptp(values)), float(np.mean(values)))
+
+
+def _plant_summary(config):
+    """Return the simulated truth, the nominal model and the true parameters."""
+    p, m = config.plant, config.nominal_model
+    plant = {'mass': p.mass, 'kf': p.motor_constant, 'damping': p.damping, 'i_max': p.i_max,
+             'noise_std': p.noise_std, 'encoder_resolution': p.encoder_resolution,
+             'servo_rate_hz': p.servo_rate_hz, 'seed': p.seed}
+    model = {'mass': m.mass, 'kf': m.motor_constant, 'damping': m.damping}
+    truth = {'theta1': p.damping / p.motor_constant, 'theta2': p.mass / p.motor_constant,
+             'phi': p.i_max}
+    return plant, model, truth
+
+
+def _noilc_summary(rms, floor):
+    """
+    Return the NOILC results: per-trial rms, noise floor and the floor figures.
+
+    ``trials_to_floor`` is the first 0-based trial index whose rms is within
+    ``FLOOR_FACTOR`` x the floor (None if none is); ``floor_ratio_after_10`` is the
+    smallest rms over trial indices 0 .. ``FLOOR_TRIALS`` (the trials run with at
+    most 10 updates) over the floor.
+    """
+    hit = next((j for j, v in enumerate(rms) if v <= FLOOR_FACTOR * floor), None)
+    return {'rms_error': rms, 'noise_floor_rms': floor, 'final_rms_error': rms[-1],
+            'trials_to_floor': hit,
+            'floor_ratio_after_10': _ratio(min(rms[:FLOOR_TRIALS + 1]), floor)}
+
+
+def _fit_summaries(fits, truth, peak):
+    """Return ``wiener_fit`` and ``linear_fit`` with their errors against the truth."""
+    wiener, linear = dict(fits['wiener']), dict(fits['linear'])
+    wiener.update(phi_over_peak_noilc=_ratio(wiener['phi'], peak),
+                  phi_error=_relative_error(wiener['phi'], truth['phi']),
+                  theta2_error=_relative_error(wiener['theta'][1], truth['theta2']))
+    for key in ('phi', 'clipped', 'grid'):  # meaningless for phi = inf
+        linear.pop(key, None)
+    linear['theta2_error'] = _relative_error(linear['theta'][1], truth['theta2'])
+    return wiener, linear
+
+
+def _spec_of(fit):
+    """Return the FeedforwardSpec of a fit (linear when phi is missing)."""
+    if fit.get('phi') is None:
+        return FeedforwardSpec('linear', theta=tuple(fit['theta']))
+    return FeedforwardSpec('wiener', theta=tuple(fit['theta']), phi=fit['phi'])
+
+
+def _checked_trial(driver, spec):
+    """Run one trial; raise RuntimeError if it was aborted."""
+    rec = driver.trial(spec)
+    if rec.meta.get('aborted'):
+        raise RuntimeError(f'the {spec.mode} trial was aborted (tracking error beyond '
+                           'error_limit)')
+    return rec
+
+
+def _training_trials(config, driver, noilc, fits):
+    """
+    Run the fitted feedforwards once on the training task (paper Fig. 4).
+
+    Returns
+    -------
+    summary : dict
+        Rms error [m] of the last NOILC trial and of the two fitted feedforwards.
+    signals : dict
+        ``time`` [s], ``reference`` [m], ``acceleration`` [m/s^2] and ``e_<method>``
+        [m], ``f_<method>`` [A] for ``noilc``, ``linear``, ``wiener``.
+
+    """
+    driver.set_task(config.task)
+    records = {'noilc': noilc['records'][-1],
+               'linear': _checked_trial(driver, FeedforwardSpec(
+                   'linear', theta=tuple(fits['linear']['theta']))),
+               'wiener': _checked_trial(driver, _spec_of(fits['wiener']))}
+    ts = config.plant.sample_time
+    r = noilc['reference']
+    signals = {'time': np.arange(r.size) * ts, 'reference': r,
+               'acceleration': feedforward_basis(r, ts)[1]}
+    for name, rec in records.items():
+        signals[f'e_{name}'] = rec.e.copy()
+        signals[f'f_{name}'] = rec.f.copy()
+    summary = {f'rms_error_{name}': rec.rms_error for name, rec in records.items()}
+    return summary, signals
+
+
+def _landscape(config, noilc, wiener):
+    """Return the cost landscape over (phi, theta2) at the optimal theta1 (Fig. 6)."""
+    sp = ProcessSensitivity.from_models(config.nominal_model, config.gains)
+    f, r = noilc['feedforward'], noilc['reference']
+    peak = float(np.max(np.abs(f)))
+    n = config['reproduce']['landscape.points']
+    phi_opt = wiener['phi']
+    centre = phi_opt if phi_opt is not None else 2.0 * peak
+    theta1, theta2 = wiener['theta']
+    phis = centre * np.geomspace(*LANDSCAPE_PHI, n)
+    theta2s = theta2 * np.linspace(*LANDSCAPE_THETA2, n)
+    cost = cost_landscape(sp, f, r, theta1, phis, theta2s)
+    return {'phi': phis.tolist(), 'theta2': theta2s.tolist(), 'cost': cost.tolist(),
+            'theta1': theta1, 'phi_opt': phi_opt, 'theta2_opt': theta2,
+            'peak_feedforward': peak, 'cost_scale': float(np.sum(sp.apply(f) ** 2))}
+
+
+def _single_move(task, distance, acceleration):
+    """Return a one-move task with the dwell, lead and settle of ``task``."""
+    return TaskSpec(distances=(distance,), accelerations=(acceleration,), dwell=task.dwell,
+                    lead=task.lead, settle=task.settle)
+
+
+def _references(config, prefix):
+    """Return the ``(distance, acceleration)`` pairs of a ``reproduce`` study."""
+    params = config['reproduce']
+    return list(zip(params[prefix + 'distances'], params[prefix + 'accelerations']))
+
+
+def _task_flexibility(config, driver, progress):
+    """ILC-BF per single-move reference, linear then Wiener (paper Fig. 7)."""
+    trials = config['ilc_learner']['ilc_bf.trials']
+    refs = []
+    for i, (d, a) in enumerate(_references(config, 'flexibility.')):
+        progress(f'  reference {i + 1}: distance {d * 1e3:g} mm, peak acceleration {a:g} m/s^2')
+        driver.set_task(_single_move(config.task, d, a))
+        entry = {'distance': d, 'acceleration': a}
+        for mode in ('linear', 'wiener'):
+            result = driver.ilc_bf(mode, trials)
+            entry.update({f'theta2_{mode}': result['theta'][1], f'theta_{mode}': result['theta'],
+                          f'rms_{mode}': result['rms_error'][-1]})
+        refs.append(entry)
+    spreads = {mode: _spread([r[f'theta2_{mode}'] for r in refs])
+               for mode in ('linear', 'wiener')}
+    return {'references': refs, 'spread_linear': spreads['linear'],
+            'spread_wiener': spreads['wiener'],
+            'ratio': _ratio(spreads['linear'], spreads['wiener'])}
+
+
+def _extrapolation(config, driver, fits):
+    """One trial per unseen reference with each fitted feedforward."""
+    specs = {'linear': FeedforwardSpec('linear', theta=tuple(fits['linear']['theta'])),
+             'wiener': _spec_of(fits['wiener'])}
+    refs = []
+    for d, a in _references(config, 'extrapolation.'):
+        driver.set_task(_single_move(config.task, d, a))
+        entry = {'distance': d, 'acceleration': a}
+        entry.update({f'rms_{m}': _checked_trial(driver, s).rms_error for m, s in specs.items()})
+        refs.append(entry)
+    means = {m: float(np.mean([r[f'rms_{m}'] for r in refs])) for m in specs}
+    return {'references': refs, 'rms_error_linear': means['linear'],
+            'rms_error_wiener': means['wiener'],
+            'ratio': _ratio(means['wiener'], means['linear'])}
+
+
+_Target = namedtuple('_Target', 'name what target value check kind')
+
+#: DESIGN section 5; ``value`` is None for those measured elsewhere.
+TARGETS = (
+    _Target('noilc_floor', f'NOILC: best rms after <= {FLOOR_TRIALS} updates / noise floor',
+            f'<= {FLOOR_FACTOR}', lambda r: r['noilc']['floor_ratio_after_10'],
+            lambda v: v <= FLOOR_FACTOR, 'ratio'),
+    _Target('phi', 'Wiener fit: phi / i_max - 1', 'within 3 %',
+            lambda r: r['wiener_fit']['phi_error'], lambda v: abs(v) <= 0.03, 'signed'),
+    _Target('theta2', 'Wiener fit: theta2 / (m/Kf) - 1', 'within 1 %',
+            lambda r: r['wiener_fit']['theta2_error'], lambda v: abs(v) <= 0.01, 'signed'),
+    _Target('spread_wiener', 'task flexibility: spread of theta2, Wiener', '<= 0.5 %',
+            lambda r: r['task_flexibility']['spread_wiener'], lambda v: v <= 0.005, 'percent'),
+    _Target('spread_ratio', 'task flexibility: spread linear / spread Wiener', '>= 6',
+            lambda r: r['task_flexibility']['ratio'], lambda v: v >= 6.0, 'ratio'),
+    _Target('extrapolation', 'extrapolation: rms Wiener / rms linear', '<= 0.25',
+            lambda r: r['extrapolation']['ratio'], lambda v: v <= 0.25, 'ratio'),
+    _Target('noilc_speed', 'NOILC update at N = 1e6 (benchmarks)', '<= 1 s, O(N) memory',
+            None, None, None),
+    _Target('fit_speed', 'Wiener fit at N = 1e5 (benchmarks)', '<= 2 s', None, None, None),
+    _Target('lockstep_rate', 'lockstep loop through topics (ROS tests)',
+            '>= 70 % of raw rclpy rate', None, None, None),
+    _Target('realtime_misses', 'realtime loop, 1 kHz, 3 processes (ROS tests)',
+            '<= 0.5 % missed', None, None, None),
+)
+
+
+def _evaluate_targets(results):
+    """Return every target with its measured value and ``met`` (None: not measured here)."""
+    out = []
+    for t in TARGETS:
+        value = t.value(results) if t.value else None
+        out.append({'name': t.name, 'what': t.what, 'target': t.target, 'measured': value,
+                    'kind': t.kind, 'met': None if value is None else bool(t.check(value))})
+    return out
+
+
+def run_experiment(config, driver, progress=print, config_path=None):
+    """
+    Run the paper's evaluation through a driver (see the module docstring).
+
+    Parameters
+    ----------
+    config : wirebonder_ff.core.config.Config
+        The configuration (also the one the driver's machine runs).
+    driver : object
+        A driver of the protocol in the module docstring.
+    progress : callable
+        ``progress(message)`` for progress lines.
+    config_path : str or pathlib.Path, optional
+        Recorded in the results.
+
+    Returns
+    -------
+    dict
+        The results (the keys of DESIGN section 4 and more); ``signals`` holds the
+        numpy arrays of Fig. 4 and is not meant for ``results.json``.
+
+    """
+    t0 = time.perf_counter()
+    plant, model, truth = _plant_summary(config)
+    results = {'mode': getattr(driver, 'mode', 'nodes'),
+               'config': None if config_path is None else str(config_path),
+               'version': __version__, 'plant': plant, 'model': model, 'truth': truth}
+    trials = config['ilc_learner']['ilc.trials']
+    progress(f'[1/6] NOILC on the training task ({trials} trials)')
+    driver.set_task(config.task)
+    noilc = driver.noilc(trials)
+    floor = noise_floor_rms(config, len(noilc['reference']))
+    results['noilc'] = _noilc_summary(noilc['rms_error'], floor)
+    progress(f'      noise floor {floor:.3e} m, last trial {noilc["rms_error"][-1]:.3e} m')
+    progress('[2/6] control-relevant fit (Wiener and linear)')
+    fits = driver.fit()
+    results['wiener_fit'], results['linear_fit'] = _fit_summaries(
+        fits, truth, float(np.max(np.abs(noilc['feedforward']))))
+    progress(f'      theta {fits["wiener"]["theta"]}, phi {fits["wiener"]["phi"]}')
+    progress('[3/6] fitted feedforwards on the training task')
+    results['training'], signals = _training_trials(config, driver, noilc, fits)
+    progress('[4/6] cost landscape')
+    results['landscape'] = _landscape(config, noilc, fits['wiener'])
+    progress('[5/6] task flexibility (ILC-BF per reference)')
+    results['task_flexibility'] = _task_flexibility(config, driver, progress)
+    progress('[6/6] extrapolation to unseen references')
+    results['extrapolation'] = _extrapolation(config, driver, fits)
+    results['targets'] = _evaluate_targets(results)
+    results['seconds'] = time.perf_counter() - t0
+    results['signals'] = signals
+    return results
+
+
+def _jsonable(obj):
+    """Convert numpy types, tuples and paths to JSON types; non-finite floats to None."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple, np.ndarray)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, Path):
+        return str(obj)
+    if obj is None or isinstance(obj, str):
+        return obj
+    raise TypeError(f'cannot write {type(obj).__name__} to JSON')
+
+
+def write_results(results, output_dir):
+    """
+    Write ``results.json`` and ``signals.npz``.
+
+    Parameters
+    ----------
+    results : dict
+        Results of :func:`run_experiment`.
+    output_dir : pathlib.Path
+        Output directory (exists).
+
+    Returns
+    -------
+    pathlib.Path
+        Path of ``results.json``.
+
+    """
+    data = {k: v for k, v in results.items() if k != 'signals'}
+    path = output_dir / 'results.json'
+    path.write_text(json.dumps(_jsonable(data), indent=1, allow_nan=False) + '\n',
+                    encoding='utf-8')
+    np.savez_compressed(output_dir / 'signals.npz', **results['signals'])
+    return path
+
+
+def _shown(value, kind):
+    """Format a measured value for a table."""
+    if value is None:
+        return 'n/a'
+    if kind == 'signed':
+        return f'{100.0 * value:+.3g} %'
+    if kind == 'percent':
+        return f'{100.0 * value:.3g} %'
+    return f'{value:.3g}'
+
+
+def target_rows(results):
+    """
+    Return the rows ``(what, measured, target, met)`` of the results table.
+
+    Parameters
+    ----------
+    results : dict
+        Results of :func:`run_experiment`.
+
+    Returns
+    -------
+    list of tuple of str
+        One row per target; ``met`` is yes, no or ``-`` (not measured here).
+
+    """
+    met = {True: 'yes', False: 'NO', None: '-'}
+    return [(t['what'], _shown(t['measured'], t['kind']), t['target'], met[t['met']])
+            for t in results['targets']]
+
+
+def _format_table(header, rows, markdown=False):
+    """Return a plain (aligned) or markdown table as text."""
+    if markdown:
+        lines = [header, ('---',) * len(header)] + list(rows)
+        return '\n'.join('| ' + ' | '.join(c.replace('|', '\\|') for c in row) + ' |'
+                         for row in lines)
+    widths = [max(len(row[i]) for row in [header] + list(rows)) for i in range(len(header))]
+    lines = [header, tuple('-' * w for w in widths)] + list(rows)
+    return '\n'.join(' | '.join(c.ljust(w) for c, w in zip(row, widths)).rstrip()
+                     for row in lines)
+
+
+_HEADER = ('what', 'measured', 'target', 'met')
+
+
+def _key_numbers(results):
+    """Return ``(quantity, value)`` rows of the headline numbers for the report."""
+    n, w, lin = results['noilc'], results['wiener_fit'], results['linear_fit']
+    truth, flex, ext = results['truth'], results['task_flexibility'], results['extrapolation']
+    phi = 'inf (linear)' if w['phi'] is None else f'{w["phi"]:.5g} A'
+    return [
+        ('noise floor (rms of S v)', f'{n["noise_floor_rms"]:.3e} m'),
+        ('NOILC rms error, first / last trial',
+         f'{n["rms_error"][0]:.3e} m / {n["rms_error"][-1]:.3e} m'),
+        ('first NOILC trial within 1.5 x floor (0-based)', str(n['trials_to_floor'])),
+        ('Wiener fit theta1, theta2 (truth)',
+         f'{w["theta"][0]:.5g} A s/m, {w["theta"][1]:.5g} A s^2/m '
+         f'({truth["theta1"]:.5g}, {truth["theta2"]:.5g})'),
+        ('Wiener fit phi (truth i_max)', f'{phi} ({truth["phi"]:.5g} A)'),
+        ('phi / max|f_NOILC| (paper 1.89)', _shown(w['phi_over_peak_noilc'], 'ratio')),
+        ('linear fit theta1, theta2', f'{lin["theta"][0]:.5g} A s/m, {lin["theta"][1]:.5g} '
+                                      'A s^2/m'),
+        ('relative cost, Wiener / linear', f'{w["relative_cost"]:.3e} / '
+                                           f'{lin["relative_cost"]:.3e}'),
+        ('training task rms, NOILC / linear / Wiener',
+         ' / '.join(f'{results["training"][f"rms_error_{m}"]:.3e}'
+                    for m in ('noilc', 'linear', 'wiener')) + ' m'),
+        ('theta2 spread, linear / Wiener', f'{_shown(flex["spread_linear"], "percent")} / '
+                                           f'{_shown(flex["spread_wiener"], "percent")}'),
+        ('extrapolation mean rms, linear / Wiener',
+         f'{ext["rms_error_linear"]:.3e} m / {ext["rms_error_wiener"]:.3e} m'),
+        ('wall time of the experiment', f'{results["seconds"]:.1f} s'),
+    ]
+
+
+def write_report(results, output_dir):
+    """
+    Write ``report.md``: configuration, results table and the four figures.
+
+    Parameters
+    ----------
+    results : dict
+        Results of :func:`run_experiment`.
+    output_dir : pathlib.Path
+        Output directory holding the figures.
+
+    Returns
+    -------
+    pathlib.Path
+        Path of ``report.md``.
+
+    """
+    parts = [
+        "# wirebonder_ff: reproduction of the paper's experiment", '',
+        f'- configuration: `{results["config"]}`',
+        f'- mode: {results["mode"]}; wirebonder_ff {results["version"]}',
+        f'- wall time: {results["seconds"]:.1f} s', '',
+        '## Targets (DESIGN section 5)', '',
+        _format_table(_HEADER, target_rows(results), markdown=True), '',
+        '## Headline numbers', '',
+        _format_table(('quantity', 'value'), _key_numbers(results), markdown=True), '',
+        '## Figures', '']
+    for key, (name, caption) in FIGURES.items():
+        parts += [f'![Fig. {key[3:]}]({name})', '', f'*{caption}*', '']
+    path = output_dir / 'report.md'
+    path.write_text('\n'.join(parts), encoding='utf-8')
+    return path
+
+
+def _parser():
+    """Return the command-line parser."""
+    parser = argparse.ArgumentParser(
+        prog='reproduce', description="Run the paper's experiment end to end and write "
+        'results.json, figures and report.md.')
+    parser.add_argument('--config', required=True, help='YAML in the node: ros__parameters '
+                        'form of config/')
+    parser.add_argument('--output', required=True, help='output directory (created)')
+    parser.add_argument('--offline', action='store_true',
+                        help='run the core simulation in this process instead of the node set')
+    parser.add_argument('--quiet', action='store_true',
+                        help='no progress lines (the results table is still printed)')
+    return parser
+
+
+def _fail(message, code):
+    """Print a one-line error and return the exit code."""
+    print(f'reproduce: error: {message}', file=sys.stderr)
+    return code
+
+
+def _make_driver(args, config, progress):
+    """Return the offline driver, or the node-set driver unless --offline."""
+    if args.offline:
+        return OfflineDriver(config, progress)
+    try:
+        from wirebonder_ff.node_driver import NodeSetDriver
+    except ImportError as err:
+        raise DriverUnavailable(f'the node-set driver (wirebonder_ff.node_driver) cannot be '
+                                f'imported: {err}; use --offline for the in-process '
+                                'simulation') from None
+    return NodeSetDriver(args.config, progress=progress)
+
+
+def _run(args, config, output, progress):
+    """Run the experiment with the chosen driver and write every output."""
+    driver = _make_driver(args, config, progress)
+    try:
+        results = run_experiment(config, driver, progress, config_path=args.config)
+    finally:
+        driver.close()
+    write_results(results, output)
+    make_figures(results, results['signals'], output)
+    write_report(results, output)
+    return results
+
+
+def main(argv=None):
+    """
+    Run ``reproduce`` from the command line.
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments (default ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        0 if the experiment ran (targets met or not), 1 if it failed on the way,
+        2 for bad arguments or configuration.
+
+    """
+    try:
+        args = _parser().parse_args(argv)
+    except SystemExit as exc:  # argparse has printed the usage and the error
+        return exc.code
+    try:
+        config = load_config(args.config)
+    except (OSError, ValueError) as err:
+        return _fail(f'bad configuration: {err}', 2)
+    output = Path(args.output)
+    try:
+        output.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        return _fail(f'cannot create the output directory: {err}', 2)
+    progress = _silent if args.quiet else (lambda msg: print(msg, flush=True))
+    try:
+        results = _run(args, config, output, progress)
+    except DriverUnavailable as err:
+        return _fail(str(err), 2)
+    except (RuntimeError, TimeoutError) as err:
+        return _fail(f'the experiment failed: {err}', 1)
+    rows = target_rows(results)
+    print(_format_table(_HEADER, rows))
+    missed = [what for what, _, _, met in rows if met == 'NO']
+    print(f'{sum(met == "yes" for *_, met in rows)} of {sum(met != "-" for *_, met in rows)} '
+          f'targets met here' + (f'; missed: {"; ".join(missed)}' if missed else '')
+          + f'; the experiment took {results["seconds"]:.1f} s. Wrote results.json, '
+          f'report.md and the figures to {output}')
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
