@@ -124,6 +124,8 @@ class NodeSetDriver:
             log = open(log_dir / f'{name}.log', 'w', encoding='utf-8')
             self._logs.append(log)
             cmd = _executable(name) + ['--ros-args', '--params-file', str(config_path)]
+            if name == 'ilc_learner':  # keep this run's learned state with its logs
+                cmd += ['-p', f'state_dir:={log_dir / "learner_state"}']
             self.processes.append(subprocess.Popen(cmd, env=env, stdout=log,
                                                    stderr=subprocess.STDOUT,
                                                    start_new_session=True))

@@ -612,6 +612,9 @@ def _parser():
     parser.add_argument('--output', required=True, help='output directory (created)')
     parser.add_argument('--offline', action='store_true',
                         help='run the core simulation in this process instead of the node set')
+    parser.add_argument('--attach', action='store_true',
+                        help='drive a node set that is already running (same ROS_DOMAIN_ID) '
+                        'instead of starting one')
     parser.add_argument('--quiet', action='store_true',
                         help='no progress lines (the results table is still printed)')
     return parser
@@ -633,7 +636,8 @@ def _make_driver(args, config, progress):
         raise DriverUnavailable(f'the node-set driver (wirebonder_ff.node_driver) cannot be '
                                 f'imported: {err}; use --offline for the in-process '
                                 'simulation') from None
-    return NodeSetDriver(args.config, progress=progress)
+    return NodeSetDriver(args.config, progress=progress, attach=args.attach,
+                         log_dir=Path(args.output) / 'node_logs')
 
 
 def _run(args, config, output, progress):

@@ -3,12 +3,10 @@ bringup: plant_simulator, controller and ilc_learner in one process, one executo
 
 The same nodes and parameters as the three separate executables (a
 ``--params-file`` applies per node name); no inter-process transport on the servo
-path, which makes lockstep trials faster.
+path.
 """
 
-import rclpy
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
-
+from .common import run_nodes
 from .controller import ControllerNode
 from .ilc_learner import IlcLearnerNode
 from .plant_simulator import PlantSimulatorNode
@@ -18,28 +16,7 @@ __all__ = ['main']
 
 def main(args=None):
     """Run the three nodes in one multi-threaded executor."""
-    rclpy.init(args=args)
-    nodes = []
-    try:
-        try:
-            nodes = [PlantSimulatorNode(), ControllerNode(), IlcLearnerNode()]
-        except ValueError as err:
-            print(f'[ERROR] cannot start: {err}', flush=True)
-            return 1
-        executor = MultiThreadedExecutor(num_threads=6)
-        for node in nodes:
-            executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        for node in nodes:
-            if hasattr(node, 'close'):
-                node.close()
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
-    return 0
+    return run_nodes([PlantSimulatorNode, ControllerNode, IlcLearnerNode], args, threads=6)
 
 
 if __name__ == '__main__':

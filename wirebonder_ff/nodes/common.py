@@ -21,7 +21,7 @@ from ..core.config import PARAMETERS, check_value
 
 __all__ = ['declare_from_table', 'parameter_values', 'ParameterGuard', 'servo_qos',
            'record_qos', 'LoopStatistics', 'yaml_reply', 'stamp_to_ns', 'ns_to_stamp',
-           'run_node']
+           'run_node', 'run_nodes']
 
 _ALWAYS_READ_ONLY = {
     'plant_simulator': {'mode', 'servo_rate_hz', 'mass', 'motor_constant', 'damping',
@@ -287,14 +287,18 @@ def _default(value):
     return str(value)
 
 
-def run_node(factory, args=None, threads=4):
+def run_nodes(factories, args=None, threads=4):
     """
-    Run one node with a multi-threaded executor until shutdown.
+    Run nodes in one multi-threaded executor until SIGINT or SIGTERM.
+
+    rclpy's own signal handler is off: both signals raise KeyboardInterrupt in
+    the main thread, so the executor, the nodes (and a node's loop thread, via
+    its ``close()``) are shut down in order and the exit is clean.
 
     Parameters
     ----------
-    factory : callable
-        Builds the node (after ``rclpy.init``).
+    factories : sequence of callable
+        Each builds one node (after ``rclpy.init``).
     args : list of str, optional
         Command-line arguments (``--ros-args ...``).
     threads : int
@@ -303,29 +307,48 @@ def run_node(factory, args=None, threads=4):
     Returns
     -------
     int
-        Exit code: 0 on a clean shutdown, 1 if the node could not start.
+        Exit code: 0 on a clean shutdown, 1 if a node could not start.
 
     """
+    import signal
+
     import rclpy
     from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=args)
-    node = None
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, interrupt)
+    signal.signal(signal.SIGINT, interrupt)  # also when started with SIGINT ignored
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    nodes = []
+    executor = None
     try:
         try:
-            node = factory()
+            for factory in factories:
+                nodes.append(factory())
         except ValueError as err:
             print(f'[ERROR] cannot start: {err}', flush=True)
             return 1
         executor = MultiThreadedExecutor(num_threads=threads)
-        executor.add_node(node)
-        executor.spin()
+        for node in nodes:
+            executor.add_node(node)
+        while rclpy.ok():  # a bounded wait, so the signal handler gets to run
+            executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if node is not None:
-            node.close() if hasattr(node, 'close') else None
+        if executor is not None:
+            executor.shutdown(timeout_sec=2.0)
+        for node in nodes:
+            if hasattr(node, 'close'):
+                node.close()
             node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+        rclpy.try_shutdown()
     return 0
+
+
+def run_node(factory, args=None, threads=4):
+    """Run one node; see :func:`run_nodes`."""
+    return run_nodes([factory], args, threads)

@@ -37,7 +37,7 @@ from ..core.feedback import DiscreteFeedback
 from ..core.reference import task_reference
 from ..core.simulation import compute_feedforward, FeedforwardSpec, ServoController
 
-__all__ = ['ControllerNode', 'record_message', 'record_from_message', 'main']
+__all__ = ['ControllerNode', 'record_message', 'record_from_message', 'trial_inputs', 'main']
 
 
 def _feedforward_spec(values):
@@ -48,15 +48,41 @@ def _feedforward_spec(values):
 
 
 def _check(values):
-    """Cross-parameter checks: the task, gains and feedforward must build."""
-    task = task_from(values)
+    """
+    Cross-parameter checks that hold for every single change.
+
+    The gains and the feedforward must build. That ``task.distances`` and
+    ``task.accelerations`` have equal lengths, and that an ``ilc`` signal is as
+    long as the task, can only hold once both are set (``ros2 param set`` sets
+    one at a time): ``start_trial`` refuses a trial until they do.
+    """
     gains_from(values)
+    _feedforward_spec(values)
+
+
+def trial_inputs(values, sample_time):
+    """
+    Build the reference and feedforward of a trial from the controller parameters.
+
+    Returns
+    -------
+    tuple
+        ``(task, r, f, clipped)``.
+
+    Raises
+    ------
+    ValueError
+        If the task or the feedforward does not fit (the message says why).
+
+    """
+    task = task_from(values)
+    r = task_reference(task, sample_time)
     spec = _feedforward_spec(values)
-    if spec.mode == 'ilc':
-        n = len(task_reference(task, 1.0 / values['servo_rate_hz']))
-        if len(spec.signal) != n:
-            raise ValueError(f'feedforward.signal has {len(spec.signal)} samples but the '
-                             f'task has {n}; set the task first or a signal of that length')
+    if spec.mode == 'ilc' and len(spec.signal) != r.size:
+        raise ValueError(f'feedforward.signal has {len(spec.signal)} samples but the task '
+                         f'has {r.size}')
+    f, clipped = compute_feedforward(spec, r, sample_time)
+    return task, r, f, clipped
 
 
 def record_message(record):
@@ -126,6 +152,7 @@ class ControllerNode(Node):
         # Parameters.
         self.values = declare_from_table(self, 'controller')
         _check(self.values)
+        trial_inputs(self.values, 1.0 / self.values['servo_rate_hz'])
         ParameterGuard(self, 'controller', self.values, check=_check,
                        applied=self._on_applied)
         self.mode = self.values['mode']
@@ -157,7 +184,7 @@ class ControllerNode(Node):
                                  callback_group=group)
         self.create_service(Trigger, '~/start_trial', self._start_trial,
                             callback_group=group)
-        self.declare_parameter('stall_timeout', 2.0)
+        self.declare_parameter('stall_timeout', 5.0)
         self.create_timer(0.25, self._watchdog, callback_group=group)
         self._record_gc = self.create_guard_condition(
             self._publish_records, callback_group=MutuallyExclusiveCallbackGroup())
@@ -195,9 +222,7 @@ class ControllerNode(Node):
                               trial_id=self.trial_id)
         values = dict(self.values)  # the snapshot this trial runs with
         try:
-            task = task_from(values)
-            r = task_reference(task, self.sample_time)
-            f, clipped = compute_feedforward(_feedforward_spec(values), r, self.sample_time)
+            task, r, f, clipped = trial_inputs(values, self.sample_time)
         except ValueError as err:
             return yaml_reply(response, False, error=str(err))
         if self._config_dirty:
@@ -282,8 +307,8 @@ class ControllerNode(Node):
         if record.meta.get('aborted'):
             self.trials_aborted += 1
             self.get_logger().error(
-                f'trial {record.meta["trial_id"]} aborted: tracking error beyond '
-                f'error_limit {self.values["error_limit"]:g} m; command ramped to zero')
+                f'trial {record.meta["trial_id"]} aborted ({record.meta.get("abort_reason")}, '
+                f'error_limit {self.values["error_limit"]:g} m); command ramped to zero')
         self._records.append(record)
         self._record_gc.trigger()  # publish outside the servo path
 
