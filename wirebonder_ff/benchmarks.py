@@ -760,32 +760,20 @@ def _pingpong_main(args):
     rclpy.init()
     node = rclpy.create_node(f'pingpong_{args.role}')
     qos = servo_qos(args.qos)
-    if args.executor == 'events':
-        from rclpy.experimental import EventsExecutor
-        executor = EventsExecutor()
-    elif args.executor == 'multi':
-        executor = MultiThreadedExecutor(num_threads=4)
+    state = {'k': 0, 'sent': 0.0, 'first': None, 'start': None, 'k0': 0, 'end': None}
+    period_ns = 500_000
+    msg = JointState()
+    msg.name = ['x']
+    if args.role == 'echo':
+        pub = node.create_publisher(JointState, 'current_command', qos)
+
+        def on_encoder(sample):
+            msg.header.stamp = sample.header.stamp
+            msg.effort = [sample.position[0] if len(sample.position) else 0.0]
+            pub.publish(msg)
+
+        node.create_subscription(JointState, 'encoder', on_encoder, qos)
     else:
-        executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    try:
-        if args.role == 'echo':
-            reply = JointState()
-            reply.name = ['x']
-            pub = node.create_publisher(JointState, 'current_command', qos)
-
-            def on_encoder(msg):
-                reply.header.stamp = msg.header.stamp
-                reply.effort = [msg.position[0] if len(msg.position) else 0.0]
-                pub.publish(reply)
-
-            node.create_subscription(JointState, 'encoder', on_encoder, qos)
-            executor.spin()
-            return 0
-        state = {'k': 0, 'sent': 0.0, 'first': None, 'start': None, 'k0': 0, 'end': None}
-        period_ns = 500_000
-        msg = JointState()
-        msg.name = ['x']
         pub = node.create_publisher(JointState, 'encoder', qos)
 
         def send():
@@ -816,6 +804,20 @@ def _pingpong_main(args):
 
         sub = node.create_subscription(JointState, 'current_command', on_command, qos)
         node.create_timer(0.05, resend)
+    # The executor last: the events executor only sees entities that exist when added.
+    if args.executor == 'events':
+        from rclpy.experimental import EventsExecutor
+        executor = EventsExecutor()
+    elif args.executor == 'multi':
+        executor = MultiThreadedExecutor(num_threads=4)
+    else:
+        executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    try:
+        if args.role == 'echo':
+            while rclpy.ok():  # spin_once: the events executor's spin() ignores SIGINT
+                executor.spin_once(timeout_sec=0.1)
+            return 0
         deadline = time.monotonic() + args.seconds + args.warmup + 60.0
         while state['end'] is None and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)
@@ -848,11 +850,22 @@ def _raw_round_trip(seconds, executor='single', qos='lockstep'):
             out, _ = drive.communicate(timeout=seconds + 90.0)
         except subprocess.TimeoutExpired:
             raise RuntimeError(f'the ping-pong did not finish{phase._logs()}') from None
-        lines = (out or b'').decode(errors='replace').strip().splitlines()
-        result = json.loads(lines[-1]) if lines else {}
+        text = (out or b'').decode(errors='replace')
+        result = _last_json(text)
         if 'round_trip_hz' not in result:
-            raise RuntimeError(f'the ping-pong failed: {result}{phase._logs()}')
+            raise RuntimeError(f'the ping-pong failed: {text[-3000:]}{phase._logs()}')
         return result
+
+
+def _last_json(text):
+    """Return the last line of ``text`` that is a JSON object, or an empty dict."""
+    for line in reversed(text.strip().splitlines()):
+        if line.startswith('{'):
+            try:
+                return json.loads(line)
+            except json.JSONDecodeError:
+                continue
+    return {}
 
 
 # -- loop: the node set --------------------------------------------------------------

@@ -77,6 +77,8 @@ PARAMETERS = {
         _p('seed', 1, 'seed of the encoder noise', 0, 2 ** 31 - 1),
         _p('publish_clock', True, 'publish simulated time on /clock (lockstep)'),
         _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
+        _p('heartbeat', 0.2, 'lockstep: republish the waiting sample after this long [s]',
+           0.01, 60.0),
     ),
     'controller': (
         _p('servo_rate_hz', 2000.0, 'servo rate [Hz], equal to the plant', 10.0, 1e5),
@@ -104,6 +106,8 @@ PARAMETERS = {
            -1e6, 1e6, max_length=10_000_000),
         _p('monitoring.publish', True, 'publish reference, tracking_error, feedforward'),
         _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
+        _p('stall_timeout', 5.0, 'abort a trial when no encoder sample came for this long [s]',
+           0.01, 3600.0),
     ),
     'ilc_learner': (
         _p('model.mass', 0.93, 'nominal moving mass [kg]', 1e-3, 1e3),
@@ -125,6 +129,7 @@ PARAMETERS = {
         _p('trial_timeout', 60.0, 'time allowed for one trial [s]', 0.1, 3600.0),
         _p('state_dir', '', 'directory of the persisted learned state; empty = '
            '~/.ros/wirebonder_ff/<namespace>/<node name>'),
+        _p('controller_name', 'controller', 'the controller node, relative to this namespace'),
     ),
     'reproduce': (
         _p('flexibility.distances',

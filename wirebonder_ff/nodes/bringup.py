@@ -1,9 +1,10 @@
 """
-bringup: plant_simulator, controller and ilc_learner in one process, one executor.
+bringup: plant_simulator, controller and ilc_learner in one process.
 
 The same nodes and parameters as the three separate executables (a
-``--params-file`` applies per node name); no inter-process transport on the servo
-path.
+``--params-file`` applies per node name); plant and controller share one
+single-threaded executor (no inter-process transport on the servo path), the
+learner runs in a multi-threaded executor on its own thread.
 """
 
 from .common import run_nodes
@@ -15,8 +16,8 @@ __all__ = ['main']
 
 
 def main(args=None):
-    """Run the three nodes in one multi-threaded executor."""
-    return run_nodes([PlantSimulatorNode, ControllerNode, IlcLearnerNode], args, threads=6)
+    """Run plant and controller on the main thread, the learner on a thread of its own."""
+    return run_nodes([PlantSimulatorNode, ControllerNode], args, background=[IlcLearnerNode])
 
 
 if __name__ == '__main__':

@@ -21,7 +21,7 @@ from ..core.config import PARAMETERS, check_value
 
 __all__ = ['declare_from_table', 'parameter_values', 'ParameterGuard', 'servo_qos',
            'record_qos', 'LoopStatistics', 'yaml_reply', 'stamp_to_ns', 'ns_to_stamp',
-           'run_node', 'run_nodes']
+           'run_node', 'run_nodes', 'check_overrides']
 
 _ALWAYS_READ_ONLY = {
     'plant_simulator': {'mode', 'servo_rate_hz', 'mass', 'motor_constant', 'damping',
@@ -287,22 +287,47 @@ def _default(value):
     return str(value)
 
 
-def run_nodes(factories, args=None, threads=4):
+def check_overrides(node, table, extra=()):
     """
-    Run nodes in one multi-threaded executor until SIGINT or SIGTERM.
+    Refuse parameters in ``--params-file`` / ``-p`` that the node does not have.
 
-    rclpy's own signal handler is off: both signals raise KeyboardInterrupt in
-    the main thread, so the executor, the nodes (and a node's loop thread, via
-    its ``close()``) are shut down in order and the exit is clean.
+    rclpy ignores an override for a parameter that is never declared; a typo in
+    a configuration file must not be silently ignored.
+
+    Raises
+    ------
+    ValueError
+        Naming the unknown parameters.
+
+    """
+    known = {spec.name for spec in PARAMETERS[table]} | set(extra) | {'use_sim_time'}
+    unknown = sorted(set(node._parameter_overrides) - known)
+    if unknown:
+        raise ValueError(f'{node.get_name()}: unknown parameter(s) {", ".join(unknown)} '
+                         f'(known: {", ".join(sorted(known))})')
+
+
+def run_nodes(factories, args=None, background=()):
+    """
+    Run nodes until SIGINT or SIGTERM.
+
+    The nodes of ``factories`` share one single-threaded executor on the main
+    thread (the servo path: no thread hand-over per sample); a node with a
+    ``main_loop(executor)`` method (the realtime plant) drives that executor
+    itself. The nodes of ``background`` (the learner, whose service calls run
+    long) get a multi-threaded executor on a thread of their own. rclpy's own
+    signal handler is off: both signals raise KeyboardInterrupt in the main
+    thread, whose executor waits are bounded, so the nodes (and any loop of
+    theirs, via ``close()``) shut down in order.
 
     Parameters
     ----------
     factories : sequence of callable
-        Each builds one node (after ``rclpy.init``).
+        Build the main-thread nodes (after ``rclpy.init``).
     args : list of str, optional
         Command-line arguments (``--ros-args ...``).
-    threads : int
-        Executor threads.
+    background : sequence of callable
+        Build the nodes of the background executor.
 
     Returns
     -------
@@ -311,9 +336,12 @@ def run_nodes(factories, args=None, threads=4):
 
     """
     import signal
+    import threading
 
     import rclpy
-    from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+    from rclpy.exceptions import ParameterException
+    from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
+                                 SingleThreadedExecutor)
     from rclpy.signals import SignalHandlerOptions
 
     def interrupt(signum, frame):
@@ -322,26 +350,35 @@ def run_nodes(factories, args=None, threads=4):
     signal.signal(signal.SIGTERM, interrupt)
     signal.signal(signal.SIGINT, interrupt)  # also when started with SIGINT ignored
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    nodes = []
-    executor = None
+    nodes, back_nodes = [], []
+    executor = back = None
     try:
         try:
-            for factory in factories:
-                nodes.append(factory())
-        except ValueError as err:
+            nodes = [factory() for factory in factories]
+            back_nodes = [factory() for factory in background]
+        except (ValueError, ParameterException) as err:
             print(f'[ERROR] cannot start: {err}', flush=True)
             return 1
-        executor = MultiThreadedExecutor(num_threads=threads)
+        executor = SingleThreadedExecutor()
         for node in nodes:
             executor.add_node(node)
+        if back_nodes:
+            back = MultiThreadedExecutor(num_threads=4)
+            for node in back_nodes:
+                back.add_node(node)
+            threading.Thread(target=back.spin, daemon=True, name='background').start()
+        loops = [n for n in nodes if hasattr(n, 'main_loop')]
+        if loops:
+            loops[0].main_loop(executor)
         while rclpy.ok():  # a bounded wait, so the signal handler gets to run
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        if executor is not None:
-            executor.shutdown(timeout_sec=2.0)
-        for node in nodes:
+        for ex in (back, executor):
+            if ex is not None:
+                ex.shutdown(timeout_sec=2.0)
+        for node in nodes + back_nodes:
             if hasattr(node, 'close'):
                 node.close()
             node.destroy_node()
@@ -349,6 +386,8 @@ def run_nodes(factories, args=None, threads=4):
     return 0
 
 
-def run_node(factory, args=None, threads=4):
-    """Run one node; see :func:`run_nodes`."""
-    return run_nodes([factory], args, threads)
+def run_node(factory, args=None, background=False):
+    """Run one node, on the main thread or (``background``) multi-threaded."""
+    if background:
+        return run_nodes([], args, background=[factory])
+    return run_nodes([factory], args)

@@ -30,8 +30,8 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import Trigger
 
-from .common import (declare_from_table, LoopStatistics, ParameterGuard, record_qos,
-                     run_node, servo_qos, stamp_to_ns, yaml_reply)
+from .common import (check_overrides, declare_from_table, LoopStatistics, ParameterGuard,
+                     record_qos, run_node, servo_qos, stamp_to_ns, yaml_reply)
 from ..core.config import gains_from, task_from
 from ..core.feedback import DiscreteFeedback
 from ..core.reference import task_reference
@@ -151,6 +151,7 @@ class ControllerNode(Node):
         super().__init__(name, **kwargs)
         # Parameters.
         self.values = declare_from_table(self, 'controller')
+        check_overrides(self, 'controller')
         _check(self.values)
         trial_inputs(self.values, 1.0 / self.values['servo_rate_hz'])
         ParameterGuard(self, 'controller', self.values, check=_check,
@@ -184,7 +185,6 @@ class ControllerNode(Node):
                                  callback_group=group)
         self.create_service(Trigger, '~/start_trial', self._start_trial,
                             callback_group=group)
-        self.declare_parameter('stall_timeout', 5.0)
         self.create_timer(0.25, self._watchdog, callback_group=group)
         self._record_gc = self.create_guard_condition(
             self._publish_records, callback_group=MutuallyExclusiveCallbackGroup())
@@ -277,7 +277,7 @@ class ControllerNode(Node):
         if not self.servo.active:
             return
         silent = time.monotonic() - self._last_sample_time
-        if silent > float(self.get_parameter('stall_timeout').value):
+        if silent > self.values['stall_timeout']:
             self.servo.stall()
             self.get_logger().error(f'trial {self.trial_id} aborted: no encoder sample for '
                                     f'{silent:.2f} s')

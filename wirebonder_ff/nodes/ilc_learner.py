@@ -41,7 +41,7 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 import yaml
 
-from .common import (declare_from_table, ParameterGuard, record_qos, run_node,
+from .common import (check_overrides, declare_from_table, ParameterGuard, record_qos, run_node,
                      yaml_reply)
 from .controller import record_from_message
 from ..core.config import gains_from
@@ -124,7 +124,7 @@ class ControllerBackend:
             self.node.get_logger().error(f'trial record refused: {err}')
             return
         with self._cond:
-            self._records[record.meta.get('trial_id')] = record
+            self._records[record.meta.get('trial_id')] = (time.monotonic(), record)
             while len(self._records) > 8:
                 self._records.pop(next(iter(self._records)))
             self._cond.notify_all()
@@ -169,6 +169,7 @@ class ControllerBackend:
         if spec.mode == 'ilc':
             values['feedforward.signal'] = list(spec.signal)
         self.set_parameters(values)
+        asked = time.monotonic()
         resp = self._call(self._start, Trigger.Request())
         info = yaml.safe_load(resp.message) if resp.message else {}
         if not resp.success:
@@ -176,14 +177,14 @@ class ControllerBackend:
         trial_id = info['trial_id']
         deadline = time.monotonic() + self.timeout() + float(info.get('duration_s', 0.0))
         with self._cond:
-            while trial_id not in self._records:
+            while trial_id not in self._records or self._records[trial_id][0] < asked:
                 left = deadline - time.monotonic()
                 if left <= 0.0:
                     raise ControllerUnavailable(
                         f'trial {trial_id} did not come back within the trial timeout; '
                         'is the plant running?')
                 self._cond.wait(timeout=min(left, 0.5))
-            record = self._records.pop(trial_id)
+            record = self._records.pop(trial_id)[1]
         self.task_id = record.meta.get('task_id')
         return record
 
@@ -194,13 +195,13 @@ class IlcLearnerNode(Node):
     def __init__(self, name='ilc_learner', **kwargs):
         super().__init__(name, **kwargs)
         self.values = declare_from_table(self, 'ilc_learner')
-        self.declare_parameter('controller_name', 'controller')
+        check_overrides(self, 'ilc_learner')
         ParameterGuard(self, 'ilc_learner', self.values, applied=self._on_applied)
         v = self.values
         self.learner = FeedforwardLearner(self._nominal(), v['ilc.wf_relative'], v['ilc.we'],
                                           v['fit.grid_points'], v['ilc_bf.w_relative'],
                                           v['ilc.max_bad_fraction'], v['ilc.divergence_factor'])
-        self.backend = ControllerBackend(self, self.get_parameter('controller_name').value,
+        self.backend = ControllerBackend(self, self.values['controller_name'],
                                          lambda: self.values['trial_timeout'])
         self._busy = threading.Lock()
         self.state = 'idle'
@@ -374,7 +375,7 @@ class IlcLearnerNode(Node):
 
 def main(args=None):
     """Run the ILC learner node."""
-    return run_node(IlcLearnerNode, args)
+    return run_node(IlcLearnerNode, args, background=True)
 
 
 if __name__ == '__main__':

@@ -13,15 +13,17 @@ Modes (parameter ``mode``, fixed at start):
   publish y_k+1. Deterministic: the same seed gives the same trials. While no
   command comes, y_k is republished every ``heartbeat`` seconds (same stamp, same
   value) so a late joiner or a lost message cannot stall the loop.
-- ``realtime``: a loop thread on absolute deadlines of a monotonic clock
-  (``next += Ts``, never a drifting timer) applies the newest command (zero-order
-  hold) at every sample; a sample whose command (stamped for the previous
-  sample) has not arrived by its deadline is counted late, and the previous
-  command is held.
+- ``realtime``: a loop on absolute deadlines of a monotonic clock (``next +=
+  Ts``, never a drifting timer) applies the newest command (zero-order hold) at
+  every sample; a sample whose command (stamped for the previous sample) has not
+  arrived by its deadline is counted late, and the previous command is held. The
+  loop runs on the main thread and drives the node's single-threaded executor
+  between deadlines (incoming commands, diagnostics), so no second Python thread
+  competes with it for the interpreter. A sample counts as missed when it was
+  late or the loop woke more than half a period after its deadline.
 """
 
 import math
-import threading
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -30,8 +32,8 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from .common import (declare_from_table, LoopStatistics, ns_to_stamp, ParameterGuard,
-                     run_node, servo_qos, stamp_to_ns)
+from .common import (check_overrides, declare_from_table, LoopStatistics, ns_to_stamp,
+                     ParameterGuard, run_node, servo_qos, stamp_to_ns)
 from ..core.config import Config, node_defaults
 from ..core.plant import HammersteinPlant
 
@@ -45,7 +47,7 @@ class PlantSimulatorNode(Node):
         super().__init__(name, **kwargs)
         # Parameters.
         self.values = declare_from_table(self, 'plant_simulator')
-        self.declare_parameter('heartbeat', 0.2)
+        check_overrides(self, 'plant_simulator')
         ParameterGuard(self, 'plant_simulator', self.values)
         params = Config({'plant_simulator': self.values,
                          'controller': node_defaults('controller')}).plant
@@ -57,9 +59,9 @@ class PlantSimulatorNode(Node):
         self.stale_commands = 0
         self.late_samples = 0
         self.overruns = 0
+        self.missed = 0
         self.nonfinite_commands = 0
         self.stats = LoopStatistics()
-        self._lock = threading.Lock()
         self._latest = None  # (stamp_ns, u, arrival monotonic) of the newest command
         # Publishers / subscriptions.
         servo = MutuallyExclusiveCallbackGroup()
@@ -74,17 +76,13 @@ class PlantSimulatorNode(Node):
         self._clock_msg = Clock()
         self.create_timer(self.values['diagnostics_period'], self._publish_diagnostics,
                           callback_group=MutuallyExclusiveCallbackGroup())
-        self._stop = threading.Event()
-        self._thread = None
+        self._stop = False
         if self.mode == 'lockstep':
-            self.create_timer(float(self.get_parameter('heartbeat').value), self._heartbeat,
-                              callback_group=servo)
+            self.create_timer(self.values['heartbeat'], self._heartbeat, callback_group=servo)
             self._last_publish = time.monotonic()
             self._publish_sample()
         else:
-            self._thread = threading.Thread(target=self._realtime_loop, daemon=True,
-                                            name='plant_realtime_loop')
-            self._thread.start()
+            self.main_loop = self._realtime_loop  # run_nodes hands it the executor
         self.get_logger().info(
             f'plant_simulator ready: mode {self.mode}, {params.servo_rate_hz:g} Hz, '
             f'm {params.mass:g} kg, Kf {params.motor_constant:g} N/A, '
@@ -112,8 +110,7 @@ class PlantSimulatorNode(Node):
     def _on_command(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
         if self.mode == 'realtime':
-            with self._lock:
-                self._latest = (t_ns, self._command_value(msg), time.monotonic())
+            self._latest = (t_ns, self._command_value(msg), time.monotonic())
             return
         expected = self.plant.sample * self.period_ns
         if t_ns != expected:
@@ -125,35 +122,45 @@ class PlantSimulatorNode(Node):
         self._publish_sample()
 
     def _heartbeat(self):
-        if time.monotonic() - self._last_publish >= 0.5 * self.get_parameter(
-                'heartbeat').value:
+        if time.monotonic() - self._last_publish >= 0.5 * self.values['heartbeat']:
             self._last_publish = time.monotonic()
             self._publish_sample()
 
     # -- realtime -------------------------------------------------------------------
-    def _realtime_loop(self):
+    def _realtime_loop(self, executor, spin_margin=4e-4):
+        """
+        Serve samples on absolute deadlines until shutdown.
+
+        Between deadlines the executor runs callbacks with a bounded wait that
+        ends ``spin_margin`` before the next deadline; the last stretch is a
+        busy wait on the monotonic clock.
+        """
+        import rclpy
         period = self.period
         next_deadline = time.monotonic() + period
         u_applied = 0.0
         self._publish_sample()
-        while not self._stop.is_set():
+        context = self.context
+        while not self._stop and rclpy.ok(context=context):
             remaining = next_deadline - time.monotonic()
-            if remaining > 3e-4:
-                time.sleep(remaining - 2.5e-4)
+            if remaining > spin_margin + 5e-5:
+                executor.spin_once(timeout_sec=remaining - spin_margin)
+                continue
             while time.monotonic() < next_deadline:
                 pass
             now = time.monotonic()
             self.stats.tick(now)
-            if now - next_deadline > 0.5 * period:
-                self.overruns += 1
-            wanted = self.plant.sample * self.period_ns
-            with self._lock:
-                latest = self._latest
-            if latest is not None and latest[0] == wanted:
+            overrun = now - next_deadline > 0.5 * period
+            self.overruns += overrun
+            latest = self._latest
+            if latest is not None and latest[0] == self.plant.sample * self.period_ns:
                 u_applied = latest[1]
                 self.stats.latency(latest[2] - (next_deadline - period))
+                late = False
             else:
+                late = True
                 self.late_samples += 1
+            self.missed += late or overrun
             self.plant.advance(u_applied)
             self._publish_sample()
             next_deadline += period
@@ -166,13 +173,13 @@ class PlantSimulatorNode(Node):
         samples = max(self.plant.sample, 1)
         level = DiagnosticStatus.OK
         message = 'ok'
-        if self.mode == 'realtime' and (self.late_samples + self.overruns) / samples > 0.005:
+        if self.mode == 'realtime' and self.missed / samples > 0.005:
             level, message = DiagnosticStatus.WARN, 'more than 0.5 % late or missed samples'
         if self.plant.nonfinite_commands or self.nonfinite_commands:
             level, message = DiagnosticStatus.WARN, 'non-finite commands treated as zero'
         values = dict(mode=self.mode, sample=self.plant.sample,
                       late_samples=self.late_samples, deadline_misses=self.overruns,
-                      miss_fraction=(self.late_samples + self.overruns) / samples,
+                      missed_samples=self.missed, miss_fraction=self.missed / samples,
                       stale_commands=self.stale_commands,
                       nonfinite_commands=self.nonfinite_commands, **s)
         status = DiagnosticStatus(level=level, name=f'{self.get_name()}: servo loop',
@@ -185,10 +192,8 @@ class PlantSimulatorNode(Node):
         self.diag_pub.publish(msg)
 
     def close(self):
-        """Stop the realtime loop thread."""
-        self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=1.0)
+        """Stop the realtime loop."""
+        self._stop = True
 
 
 def main(args=None):
