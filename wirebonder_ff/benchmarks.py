@@ -53,6 +53,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import tracemalloc
 
 import numpy as np
 from scipy.signal import butter, sosfilt
@@ -281,13 +282,22 @@ def bench_noilc(samples, repeats=5, config_path=DEFAULT_CONFIG, seed=0, lifted=N
         times.append(time.perf_counter() - t0)
         _progress(f'noilc: update {i + 1}/{repeats} of {samples} samples: {times[-1]:.4f} s')
     update_peak = _peak_rss_mb()
+    # The heap keeps what the setup freed, so RSS hardly moves for small N: the bytes
+    # the update allocates (numpy reports its buffers to tracemalloc) show O(N) directly.
+    tracemalloc.start()
+    tracemalloc.reset_peak()
+    solver.update(e, f_j)
+    traced_peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
     out = {'benchmark': 'noilc', 'samples': samples,
            'seconds': statistics.median(times), 'seconds_min': min(times),
            'repeats': len(times), 'setup_seconds': setup,
            'transient_samples': solver.transient,
            'peak_rss_mb': max(setup_peak, update_peak),
            'setup_peak_rss_mb': setup_peak,
-           'start_rss_mb': start_rss}
+           'start_rss_mb': start_rss,
+           'update_alloc_peak_mb': traced_peak / 2 ** 20,
+           'update_alloc_bytes_per_sample': traced_peak / samples}
     if reset and baseline is not None:
         increment = max(update_peak - baseline, 0.0)
         out.update(update_baseline_rss_mb=baseline, update_peak_rss_mb=update_peak,
@@ -521,7 +531,8 @@ def _sweep(name, extra):
                   f'{g["seconds_ratio"]:.2f}, time per sample x '
                   f'{g["seconds_per_sample_ratio"]:.2f} (1.0 = linear)')
     keys = ('samples', 'seconds', 'setup_seconds', 'peak_rss_mb', 'update_rss_increment_mb',
-            'update_bytes_per_sample', 'cost', 'grid_cost_ratio')
+            'update_alloc_peak_mb', 'update_alloc_bytes_per_sample', 'cost',
+            'grid_cost_ratio')
     table = [{k: run[k] for k in keys if k in run} for run in runs]
     for row in table:
         _progress(f'{name} sweep: ' + ', '.join(f'{k} {v:.4g}' for k, v in row.items()))

@@ -289,22 +289,26 @@ def _default(value):
 
 def check_overrides(node, table, extra=()):
     """
-    Refuse parameters in ``--params-file`` / ``-p`` that the node does not have.
+    Warn about parameters in ``--params-file`` / ``-p`` that the node does not have.
 
     rclpy ignores an override for a parameter that is never declared; a typo in
-    a configuration file must not be silently ignored.
+    a configuration file must not go unnoticed. It is a warning, not a refusal,
+    because wildcard blocks (``/**:``) and process-wide ``-p`` legitimately carry
+    other nodes' parameters.
 
-    Raises
-    ------
-    ValueError
-        Naming the unknown parameters.
+    Returns
+    -------
+    list of str
+        The unknown names.
 
     """
     known = {spec.name for spec in PARAMETERS[table]} | set(extra) | {'use_sim_time'}
     unknown = sorted(set(node._parameter_overrides) - known)
     if unknown:
-        raise ValueError(f'{node.get_name()}: unknown parameter(s) {", ".join(unknown)} '
-                         f'(known: {", ".join(sorted(known))})')
+        node.get_logger().warning(
+            f'ignoring parameter(s) this node does not have: {", ".join(unknown)} '
+            '(a typo? fine if they belong to another node of a wildcard block)')
+    return unknown
 
 
 def run_nodes(factories, args=None, background=()):

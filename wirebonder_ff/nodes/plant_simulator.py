@@ -16,7 +16,8 @@ Modes (parameter ``mode``, fixed at start):
 - ``realtime``: a loop on absolute deadlines of a monotonic clock (``next +=
   Ts``, never a drifting timer) applies the newest command (zero-order hold) at
   every sample; a sample whose command (stamped for the previous sample) has not
-  arrived by its deadline is counted late, and the previous command is held. The
+  arrived by its deadline is counted late, and the newest command that did arrive
+  (an answer to an older sample) is held. The
   loop runs on the main thread and drives the node's single-threaded executor
   between deadlines (incoming commands, diagnostics), so no second Python thread
   competes with it for the interpreter. A sample counts as missed when it was
@@ -153,13 +154,12 @@ class PlantSimulatorNode(Node):
             overrun = now - next_deadline > 0.5 * period
             self.overruns += overrun
             latest = self._latest
-            if latest is not None and latest[0] == self.plant.sample * self.period_ns:
-                u_applied = latest[1]
-                self.stats.latency(latest[2] - (next_deadline - period))
-                late = False
-            else:
-                late = True
-                self.late_samples += 1
+            late = latest is None or latest[0] != self.plant.sample * self.period_ns
+            if latest is not None:
+                u_applied = latest[1]  # zero-order hold of the newest command
+                if not late:
+                    self.stats.latency(latest[2] - (next_deadline - period))
+            self.late_samples += late
             self.missed += late or overrun
             self.plant.advance(u_applied)
             self._publish_sample()
