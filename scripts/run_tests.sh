@@ -9,6 +9,9 @@ bash scripts/setup.sh
 # shellcheck disable=SC1091
 . scripts/env.sh
 
+# One BLAS thread: the core's small batched matrices (NOILC's Riccati tail) run slower when
+# OpenBLAS spreads them over the two cores, and node tests share the cores with child processes.
+export OPENBLAS_NUM_THREADS=1
 echo "[run_tests] pytest (ROS_DOMAIN_ID=${ROS_DOMAIN_ID}; tests pick their own per process)"
 rc=0
 python -m pytest -q -p no:cacheprovider --timeout=600 test/ "$@" || rc=$?

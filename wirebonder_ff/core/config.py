@@ -186,9 +186,13 @@ def check_value(node, name, value):
             f'[{len(value)} values]'
         raise ValueError(f'{node}.{name} = {shown!r} refused: {what}')
 
-    def number(v):
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            fail(f'expected a number, got {type(v).__name__}')
+    def number(v, integer=False):
+        allowed = int if integer else float
+        if isinstance(v, bool) or not isinstance(v, allowed):
+            hint = ' (write a double with a decimal point, e.g. 1.0)' \
+                if isinstance(v, int) and not isinstance(v, bool) else ''
+            fail(f'expected {"an integer" if integer else "a double"} in '
+                 f'[{spec.low:g}, {spec.high:g}], got {type(v).__name__}{hint}')
         v = float(v)
         if not math.isfinite(v) or not (spec.low <= v <= spec.high):
             fail(f'allowed range is [{spec.low:g}, {spec.high:g}]')
@@ -199,9 +203,7 @@ def check_value(node, name, value):
             fail('expected true or false')
         return value
     if isinstance(default, int):
-        if isinstance(value, bool) or not isinstance(value, int):
-            fail('expected an integer')
-        number(value)
+        number(value, integer=True)
         return int(value)
     if isinstance(default, float):
         return number(value)
@@ -210,7 +212,7 @@ def check_value(node, name, value):
             fail(f'allowed values are {", ".join(spec.choices)}')
         return value
     if not isinstance(value, (list, tuple)):
-        fail('expected a list of numbers')
+        fail(f'expected a list of doubles in [{spec.low:g}, {spec.high:g}]')
     if len(value) == 0 or len(value) > spec.max_length:
         fail(f'length must be 1 .. {spec.max_length}')
     return [number(v) for v in value]
@@ -335,6 +337,10 @@ def config_from_dict(data, source='<dict>'):
     if rate_p != rate_c:
         raise ValueError(f'{source}: servo_rate_hz of plant_simulator ({rate_p}) and '
                          f'controller ({rate_c}) differ')
+    mode_p, mode_c = values['plant_simulator']['mode'], values['controller']['mode']
+    if mode_p != mode_c:
+        raise ValueError(f'{source}: mode of plant_simulator ({mode_p}) and controller '
+                         f'({mode_c}) differ')
     try:
         cfg.plant, cfg.gains, cfg.task, cfg.feedforward, cfg.nominal_model
         task_from(values['reproduce'], 'flexibility.')

@@ -186,7 +186,8 @@ class FeedforwardLearner:
         if key not in self._models:
             self._models = {k: v for k, v in self._models.items() if k[0] != 'noilc'}
             self._models[key] = NoilcSolver(sp, self.wf_relative, self.we,
-                                            end_samples=end_samples)
+                                            end_samples=end_samples,
+                                            ramp_samples=min(end_samples // 2, 40))
         return sp, self._models[key]
 
     def run_ilc(self, backend, trials, progress=None, keep=False):
@@ -263,7 +264,8 @@ class FeedforwardLearner:
                 self.events.append(f'trial {j + 1}: rms {rec.rms_error:.3g} m > '
                                    f'{self.divergence_factor:g} x best {best[0]:.3g} m: rolled '
                                    f'back to the best f, wf_relative raised to {wf:.3g}')
-                solver = NoilcSolver(sp, wf, self.we, end_samples=backend.settle_samples)
+                solver = NoilcSolver(sp, wf, self.we, end_samples=solver.end_samples,
+                                     ramp_samples=solver.ramp_samples)
                 continue
             f = solver.update(rec.e, rec.f).f
             self.next_feedforward = f

@@ -82,12 +82,17 @@ class NoilcSolver:
         Number of samples at the end of the trial with the raised weight.
     end_weight : float
         Factor on wf over those samples, >= 1.
+    ramp_samples : int
+        The factor rises geometrically from 1 to ``end_weight`` over the first
+        ``ramp_samples`` samples of the window (a step invites large f in the
+        last free samples, which a mismatched model then mispredicts).
     tol : float
         Relative accuracy at which a time-varying gain counts as stationary.
 
     """
 
-    def __init__(self, sp, wf_relative, we=1.0, end_samples=0, end_weight=1e6, tol=1e-13):
+    def __init__(self, sp, wf_relative, we=1.0, end_samples=0, end_weight=1e6, ramp_samples=0,
+                 tol=1e-13):
         if not (np.isfinite(wf_relative) and wf_relative > 0.0):
             raise ValueError(f'wf_relative = {wf_relative!r} must be finite and > 0')
         if not (np.isfinite(we) and we > 0.0):
@@ -97,6 +102,7 @@ class NoilcSolver:
         self.sp = sp
         self.end_samples = int(end_samples)
         self.end_weight = float(end_weight)
+        self.ramp_samples = min(max(int(ramp_samples), 0), self.end_samples)
         self.wf_relative = float(wf_relative)
         self.we = float(we)
         self.wf = self.wf_relative * self.we * sp.gain_scale ** 2
@@ -135,7 +141,25 @@ class NoilcSolver:
     @property
     def transient(self):
         """Length L of the end transient with time-varying gains [samples]."""
+        self._extend_tail(np.inf)
         return len(self._tail_r)
+
+    def window_weights(self):
+        """
+        Return the factors on wf over the end window, in time order.
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape ``(end_samples,)``; the trial's weight ``w_k`` is 1 before the
+            window and these values in its last ``end_samples`` samples.
+
+        """
+        w = np.full(self.end_samples, self.end_weight)
+        ramp = self.ramp_samples
+        if ramp:
+            w[:ramp] = self.end_weight ** (np.arange(1, ramp + 1) / ramp)
+        return w
 
     def _riccati_step(self, p, lam_i):
         a, b, c, d = self._a, self._b, self._c, self._d
@@ -144,57 +168,69 @@ class NoilcSolver:
         p = c.T @ c + a.T @ p @ (a - b @ k) - (c.T @ d) @ k
         return 0.5 * (p + p.T), k[0], r
 
-    def _riccati_tail(self, tol, block=4096, max_length=50_000_000):
+    def _riccati_tail(self, tol):
         """
-        Time-varying gains from the end of the trial until they are stationary.
+        Start the time-varying gains from the end of the trial (lazily extended).
 
         Entry ``i`` belongs to sample ``N - 1 - i`` and uses ``P_(N-i)``. The
-        raised-weight end window is iterated; after it the closed form around
-        the stationary solution gives the gains in vectorised blocks, until
+        raised-weight end window is iterated here; after it the closed form
+        around the stationary solution gives the gains in vectorised blocks
+        (:meth:`_extend_tail`), only as far as a trial needs them, until
         ``|K_i - K_inf| <= tol |K_inf|`` for good.
         """
-        a, b, c, d, lam = self._a, self._b, self._c, self._d, self._lam
+        a, b, lam = self._a, self._b, self._lam
         p = np.zeros_like(a)
         gains, rs = [], []
-        for _ in range(self.end_samples):
-            p, k, r = self._riccati_step(p, lam * self.end_weight)
+        for w in self.window_weights()[::-1]:
+            p, k, r = self._riccati_step(p, lam * w)
             gains.append(k)
             rs.append(r)
-        delta0 = p - self._p_inf
-        modes, v, vinv = self._modes, self._modal_v, self._modal_vinv
-        w_modal = vinv @ (b @ b.T / self._r_inf) @ vinv.T
-        prod = modes[:, None] * modes[None, :]
-        y0 = np.linalg.inv(delta0)
+        self._tol = tol
+        self._y0 = np.linalg.inv(p - self._p_inf)
+        modes, vinv = self._modes, self._modal_vinv
+        self._w_modal = vinv @ (b @ b.T / self._r_inf) @ vinv.T / (
+            1.0 - modes[:, None] * modes[None, :])
+        self._tail_done = False
+        self._closed_form_start = 0
+        self._set_tail(np.array(gains).reshape(-1, a.shape[0]), np.array(rs))
+
+    def _set_tail(self, gains, rs):
+        c, d = self._c, self._d
+        self._tail_k = gains                                 # (L, n)
+        self._tail_r = rs                                    # (L,)
+        self._tail_ccl = c[0][None, :] - d[0, 0] * gains
+
+    def _extend_tail(self, needed, max_length=50_000_000):
+        """Compute tail gains until ``needed`` entries exist or the gains are stationary."""
+        a, b, c, d = self._a, self._b, self._c, self._d
+        v, vinv, modes = self._modal_v, self._modal_vinv, self._modes
         k_norm = np.linalg.norm(self._k_inf)
-        dd = float((d.T @ d)[0, 0]) + lam
-        start = 0
-        while True:
+        dd = float((d.T @ d)[0, 0]) + self._lam
+        log_modes = np.log(modes.astype(complex))
+        while not self._tail_done and len(self._tail_r) < needed:
+            start = self._closed_form_start
+            block = min(max(4096, start), 262144)
             m = np.arange(start, start + block)
-            pw = np.exp(np.log(modes.astype(complex))[None, :] * m[:, None])  # (B, n)
+            pw = np.exp(log_modes[None, :] * m[:, None])                       # (B, n)
             a_m = (v[None] * pw[:, None, :]) @ vinv                              # A_cl^m
-            g_m = v[None] @ ((w_modal / (1.0 - prod))[None]
+            g_m = v[None] @ (self._w_modal[None]
                              * (1.0 - pw[:, :, None] * pw[:, None, :])) @ v.T[None]
-            inner = np.linalg.inv(y0[None] + g_m)
+            inner = np.linalg.inv(self._y0[None] + g_m)
             delta = np.real(np.swapaxes(a_m, 1, 2) @ inner @ a_m)
             p_m = self._p_inf[None] + 0.5 * (delta + np.transpose(delta, (0, 2, 1)))
             pb = p_m @ b[:, 0]                                                  # (B, n)
             r_m = dd + pb @ b[:, 0]
             k_m = (pb @ a + (d.T @ c)[0][None]) / r_m[:, None]
-            gains.extend(k_m)
-            rs.extend(r_m)
-            off = np.linalg.norm(k_m - self._k_inf, axis=1) > tol * k_norm
+            off = np.linalg.norm(k_m - self._k_inf, axis=1) > self._tol * k_norm
             if not off[-block // 4:].any():
-                last = int(np.nonzero(off)[0][-1]) + 1 if off.any() else 0
-                del gains[self.end_samples + start + last + 1:]
-                del rs[self.end_samples + start + last + 1:]
-                break
-            start += block
-            block = min(2 * block, 262144)
+                keep = int(np.nonzero(off)[0][-1]) + 2 if off.any() else 1
+                k_m, r_m = k_m[:keep], r_m[:keep]
+                self._tail_done = True
+            self._set_tail(np.concatenate([self._tail_k, k_m]),
+                           np.concatenate([self._tail_r, r_m]))
+            self._closed_form_start = start + block
             if start > max_length:
                 raise RuntimeError('the Riccati recursion did not reach its stationary gain')
-        self._tail_k = np.array(gains)                      # (L, n)
-        self._tail_r = np.array(rs)                         # (L,)
-        self._tail_ccl = c[0][None, :] - d[0, 0] * self._tail_k
 
     def _modal_powers(self, length):
         """``modes[i] ** m`` for m = 0 .. length-1, shape (n, length)."""
@@ -246,7 +282,8 @@ class NoilcSolver:
         bt = np.asarray(target, dtype=float) / self._sigma
         n_samples = bt.shape[0]
         b_col = self._b[:, 0]
-        n_tail = min(self.transient, n_samples)
+        self._extend_tail(n_samples)
+        n_tail = min(len(self._tail_r), n_samples)
         kb = n_samples - n_tail  # samples 0 .. kb-1 form the bulk
         g = np.empty(n_samples)
         # Backward sweep over the transient (exact, time-varying gains).
@@ -302,7 +339,7 @@ class NoilcSolver:
         f_next = self.solve(e + self.sp.apply(f_j))
         predicted = e - self.sp.apply(f_next - f_j)
         return NoilcSolution(f=f_next, predicted_error=predicted,
-                             transient=min(self.transient, e.shape[0]))
+                             transient=min(len(self._tail_r), e.shape[0]))
 
 
 def noilc_update(sp, error, feedforward, wf_relative, we=1.0):

@@ -129,7 +129,7 @@ class TaskSpec:
 
     def settle_samples(self, sample_time):
         """Return the number of samples of the final settle."""
-        return int(self.settle / sample_time)
+        return int(round(self.settle / sample_time))
 
 
 def task_reference(task, sample_time, max_samples=10_000_000):

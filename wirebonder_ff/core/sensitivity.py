@@ -107,6 +107,8 @@ class StateSpaceFilter:
         if self.delay == 0:
             return sosfilt(self.sos, x, axis=-1)
         y = np.zeros_like(x)
+        if x.shape[-1] <= self.delay:
+            return y
         y[..., self.delay:] = sosfilt(self.sos, x[..., :x.shape[-1] - self.delay], axis=-1)
         return y
 
@@ -204,6 +206,15 @@ def _invariant_zpk(a, b, c, d):
     if d[0, 0] != 0.0:
         # Biproper: the zeros are the poles of the inverse system.
         return eigvals(a - b @ c / d[0, 0]), eigvals(a), d[0, 0]
+    cb = (c @ b)[0, 0]
+    if abs(cb) > 1e-12 * np.linalg.norm(c) * np.linalg.norm(b):
+        # Relative degree 1: the zeros are the eigenvalues of A restricted to the
+        # kernel of C along B, i.e. the nonzero eigenvalues of (I - B C / CB) A
+        # (one eigenvalue is exactly 0 and is dropped).
+        proj = (np.eye(n) - b @ c / cb) @ a
+        ev = eigvals(proj)
+        ev = np.delete(ev, np.argmin(np.abs(ev)))
+        return ev, eigvals(a), cb
     pencil_a = np.block([[a, b], [c, d]])
     pencil_e = np.zeros_like(pencil_a)
     pencil_e[:n, :n] = np.eye(n)

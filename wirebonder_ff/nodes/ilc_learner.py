@@ -152,7 +152,7 @@ class ControllerBackend:
         values = {n: _value_of(v) for n, v in zip(names, resp.values)}
         self.sample_time = 1.0 / values['servo_rate_hz']
         self.gains = gains_from(values)
-        self.settle_samples = int(values['task.settle'] / self.sample_time)
+        self.settle_samples = int(round(values['task.settle'] / self.sample_time))
 
     def set_parameters(self, values):
         """Set controller parameters atomically; raise LearningError if refused."""

@@ -1,0 +1,135 @@
+"""
+Robustness of NOILC and the Wiener fit: where the method holds and where it stops.
+
+Closed loop through the core simulation (SimulationBackend + FeedforwardLearner) on
+a two-move task (30 and 80 m/s^2, 10 mm). Varied: truth mass and motor constant,
+saturation depth (i_max), encoder noise and the nominal model's mass error. Where
+the method should hold, NOILC reaches 1.5 x the noise floor within 10 trials and
+the fit recovers phi within 3 % and theta2 within 1 %. Measured limits (see the
+cases below):
+
+- deep saturation (peak x / i_max >~ 0.7): the linear model overestimates the
+  local gain (1 - depth^2) and NOILC slows down: it needs 10-30 trials; the fit
+  is still accurate. When the required current exceeds what g(u_max) can give,
+  NOILC cannot converge and the fit is biased.
+- negligible saturation (peak x / i_max < ~0.01): phi is unidentifiable (large
+  std, the fit returns an effectively linear h); theta2 is still exact.
+- nominal mass error beyond about +-20 %: NOILC (wf_relative 1e-6) needs 12+
+  trials, with a transient rms growth on the way.
+- the feedback-only first trial exceeds the default 2 mm error limit when the
+  stage needs more than ~0.7 of i_max: the learner refuses to start.
+"""
+
+import functools
+
+import pytest
+
+from oracles import learning_case
+from wirebonder_ff.core.learning import LearningError
+
+pytestmark = pytest.mark.slow
+
+WIDE_LIMIT = 0.05  # m: error limit that lets a feedback-only trial in deep saturation run
+
+
+@functools.lru_cache(maxsize=None)
+def case(**kwargs):
+    return learning_case(**kwargs)
+
+
+def cached(kwargs):
+    return case(**kwargs)
+
+
+HOLDS = {
+    'nominal': {},
+    'mass_0.5x': dict(mass=0.5),
+    'motor_constant_1.5x': dict(motor_constant=1.5),
+    'depth_0.2': dict(i_max=24.5),
+    'depth_0.35': dict(i_max=14.0),
+    'depth_0.6': dict(i_max=8.2),
+    'depth_0.02': dict(i_max=200.0),
+    'noise_5e-9': dict(noise_std=5e-9),
+    'noise_1e-7': dict(noise_std=1e-7),
+    'model_mass_-20%': dict(mass_error=-0.2),
+    'model_mass_+20%': dict(mass_error=0.2),
+}
+
+
+@pytest.mark.parametrize('name', list(HOLDS))
+def test_method_holds(name):
+    out = cached(HOLDS[name])
+    assert out['events'] == []
+    assert out['ratio'][-1] <= 1.5, out['ratio']
+    assert out['phi'] == pytest.approx(1.0, abs=0.03)
+    assert out['theta2'] == pytest.approx(1.0, abs=0.01)
+    assert out['clipped'] == 0 and out['saturated'] == 0
+
+
+def test_noise_free_floor_is_the_encoder_resolution():
+    out = cached(dict(noise_std=0.0))
+    assert out['floor'] == 0.0          # at rest without noise the encoder reads 0
+    assert out['rms'][-1] <= 5e-9       # one count of the 5 nm encoder
+    assert out['phi'] == pytest.approx(1.0, abs=0.03)
+    assert out['theta2'] == pytest.approx(1.0, abs=0.01)
+
+
+def test_linear_fit_absorbs_the_saturation_into_theta2():
+    """The deeper the saturation, the more a linear F overestimates m/Kf."""
+    depths = ('depth_0.02', 'depth_0.2', 'depth_0.35', 'nominal', 'depth_0.6')
+    lin = [cached(HOLDS[d])['linear_theta2'] for d in depths]
+    assert all(a < b for a, b in zip(lin, lin[1:]))
+    assert lin[0] == pytest.approx(1.0, abs=1e-3)
+    assert lin[-1] > 1.05
+
+
+def test_deep_saturation_slows_noilc_but_the_fit_holds():
+    """Peak x / i_max = 0.8: local plant gain 1 - 0.8^2 = 0.36 of the model's."""
+    out = cached(dict(i_max=6.1, error_limit=WIDE_LIMIT, guard=False, trials=20))
+    assert out['depth'] == pytest.approx(0.8, abs=0.03)
+    assert min(out['ratio'][:10]) > 1.5    # the 10-trial bound does not hold here ...
+    assert min(out['ratio']) <= 1.5        # ... but NOILC converges (13 trials measured)
+    assert out['phi'] == pytest.approx(1.0, abs=0.03)
+    assert out['theta2'] == pytest.approx(1.0, abs=0.01)
+
+
+def test_infeasible_saturation_stalls_noilc_and_biases_the_fit():
+    """i_max 4.5 A < the ~4.9 A the 80 m/s^2 move needs: no command can track it."""
+    out = cached(dict(i_max=4.5, error_limit=WIDE_LIMIT))
+    assert out['depth'] > 0.98
+    assert min(out['ratio']) > 100.0
+    assert out['saturated'] > 0 or out['peak_f'] > 12.0   # beyond u_max
+    assert abs(out['theta2'] - 1.0) > 0.02  # biased (4.5 % measured)
+
+
+@pytest.mark.parametrize('i_max', [1e3, 1e4])
+def test_negligible_saturation_makes_phi_unidentifiable(i_max):
+    out = cached(dict(i_max=i_max))
+    assert out['depth'] < 6e-3
+    assert out['ratio'][-1] <= 1.5          # NOILC does not care
+    assert out['theta2'] == pytest.approx(1.0, abs=0.01)
+    assert out['linear_theta2'] == pytest.approx(1.0, abs=1e-3)
+    assert abs(out['phi'] - 1.0) > 0.1     # phi is not recovered ...
+    assert out['phi_std'] > 0.05           # ... and the fit says so
+    assert out['phi_over_peak'] > 100.0    # h is effectively linear over the data
+
+
+def test_feedback_only_first_trial_beyond_the_error_limit_is_refused():
+    """Depth 0.7: the first NOILC trial (no feedforward) exceeds the 2 mm error limit."""
+    with pytest.raises(LearningError, match='aborted'):
+        learning_case(i_max=7.0, trials=1, fit=False)
+
+
+@pytest.mark.parametrize('mass_error', [-0.3])
+def test_large_model_error_slows_noilc(mass_error):
+    out = cached(dict(mass_error=mass_error, guard=False, trials=15))
+    assert min(out['ratio'][:10]) > 1.5
+    assert min(out['ratio']) <= 1.5         # 12 trials measured
+    assert out['phi'] == pytest.approx(1.0, abs=0.03)
+    assert out['theta2'] == pytest.approx(1.0, abs=0.01)
+
+
+def test_divergence_guard_lets_a_converging_noilc_finish():
+    """+25 % mass error: with the ramped end window NOILC converges without a rollback."""
+    out = learning_case(mass_error=0.25, trials=30, fit=False)
+    assert min(out['ratio'][:11]) <= 1.5
