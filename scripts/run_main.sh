@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# The main job: set up, then reproduce the paper's experiment end to end and print the
-# results table. Extra arguments are passed on to `python -m wirebonder_ff.reproduce`.
+# The main job: set up, then reproduce the paper's experiment end to end through the ROS 2
+# node set (plant_simulator, controller, ilc_learner: NOILC, Wiener fit, ILC-BF) and print
+# the results table. Extra arguments are passed on to `python -m wirebonder_ff.reproduce`
+# (e.g. --offline to run the same experiment on the core alone, in seconds).
 set -euo pipefail
 
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -10,8 +12,7 @@ bash scripts/setup.sh
 . scripts/env.sh
 
 echo "[run_main] reproduce (ROS_DOMAIN_ID=${ROS_DOMAIN_ID})"
-python -m wirebonder_ff.reproduce --config config/wirebonder_ff.yaml --output results/ \
-    --offline "$@"
+python -m wirebonder_ff.reproduce --config config/wirebonder_ff.yaml --output results/ "$@"
 
 if [ -f results/report.md ]; then
     echo "[run_main] results/report.md:"
