@@ -23,6 +23,9 @@ try:
     rclpy.spin(node)
 except (KeyboardInterrupt, ExternalShutdownException):
     pass
+except Exception:  # rclpy's SIGINT handler may shut the context down mid-wait
+    if rclpy.ok():
+        raise
 print('clean exit', flush=True)
 """
 
