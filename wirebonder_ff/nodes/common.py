@@ -11,6 +11,7 @@ import json
 import math
 import time
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
@@ -21,7 +22,7 @@ from ..core.config import PARAMETERS, check_value
 
 __all__ = ['declare_from_table', 'parameter_values', 'ParameterGuard', 'servo_qos',
            'record_qos', 'LoopStatistics', 'yaml_reply', 'stamp_to_ns', 'ns_to_stamp',
-           'run_node', 'run_nodes', 'check_overrides']
+           'run_node', 'run_nodes', 'check_overrides', 'publish_status']
 
 _ALWAYS_READ_ONLY = {
     'plant_simulator': {'mode', 'servo_rate_hz', 'mass', 'motor_constant', 'damping',
@@ -246,6 +247,36 @@ class LoopStatistics:
         if n:
             out['latency_us_p99'] = float(np.percentile(self._latency[:n], 99) * 1e6)
         return out
+
+
+def publish_status(node, publisher, what, level, message, values):
+    """
+    Publish one diagnostic_msgs/DiagnosticArray with a single status.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        The reporting node (its name and namespace label the status).
+    publisher : rclpy.publisher.Publisher
+        Publisher of ``diagnostics``.
+    what : str
+        What the status is about, e.g. ``servo loop``.
+    level : bytes
+        ``DiagnosticStatus.OK``, ``WARN`` or ``ERROR``.
+    message : str
+        One-line summary.
+    values : dict
+        Key-value pairs (floats to 6 significant digits).
+
+    """
+    status = DiagnosticStatus(level=level, name=f'{node.get_name()}: {what}', message=message,
+                              hardware_id=node.get_namespace())
+    status.values = [KeyValue(key=k, value=f'{v:.6g}' if isinstance(v, float) else str(v))
+                     for k, v in values.items()]
+    msg = DiagnosticArray()
+    msg.header.stamp = node.get_clock().now().to_msg()
+    msg.status = [status]
+    publisher.publish(msg)
 
 
 def yaml_reply(response, success, **fields):

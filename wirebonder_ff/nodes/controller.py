@@ -22,7 +22,7 @@ import json
 import math
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
@@ -31,7 +31,7 @@ from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import Trigger
 
 from .common import (check_overrides, declare_from_table, LoopStatistics, ParameterGuard,
-                     record_qos, run_node, servo_qos, stamp_to_ns, yaml_reply)
+                     publish_status, record_qos, run_node, servo_qos, stamp_to_ns, yaml_reply)
 from ..core.config import gains_from, task_from
 from ..core.feedback import DiscreteFeedback
 from ..core.reference import task_reference
@@ -334,14 +334,7 @@ class ControllerNode(Node):
                       out_of_order_samples=self.out_of_order,
                       clipped_feedforward_samples=self.clipped_total,
                       feedforward=self.values['feedforward.mode'], **s)
-        status = DiagnosticStatus(level=level, name=f'{self.get_name()}: servo loop',
-                                  message=message, hardware_id=self.get_namespace())
-        status.values = [KeyValue(key=k, value=f'{v:.6g}' if isinstance(v, float) else str(v))
-                         for k, v in values.items()]
-        msg = DiagnosticArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status = [status]
-        self.diag_pub.publish(msg)
+        publish_status(self, self.diag_pub, 'servo loop', level, message, values)
 
 
 def main(args=None):

@@ -31,7 +31,7 @@ from pathlib import Path
 import threading
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rcl_interfaces.msg import Parameter as ParameterMsg
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
@@ -41,8 +41,8 @@ from std_msgs.msg import Float64MultiArray, String
 from std_srvs.srv import Trigger
 import yaml
 
-from .common import (check_overrides, declare_from_table, ParameterGuard, record_qos, run_node,
-                     yaml_reply)
+from .common import (check_overrides, declare_from_table, ParameterGuard, publish_status,
+                     record_qos, run_node, yaml_reply)
 from .controller import record_from_message
 from ..core.config import gains_from
 from ..core.learning import FeedforwardLearner, LearningError
@@ -363,14 +363,8 @@ class IlcLearnerNode(Node):
                   'fitted': lr.wiener is not None,
                   'phi': lr.wiener.phi if lr.wiener is not None else '',
                   'bad_records': self.backend.bad_records, 'last_error': self.last_error}
-        status = DiagnosticStatus(level=level, name=f'{self.get_name()}: learning',
-                                  message=self.last_error or self.state,
-                                  hardware_id=self.get_namespace())
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in values.items()]
-        msg = DiagnosticArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status = [status]
-        self.diag_pub.publish(msg)
+        publish_status(self, self.diag_pub, 'learning', level, self.last_error or self.state,
+                       values)
 
 
 def main(args=None):

@@ -27,14 +27,14 @@ Modes (parameter ``mode``, fixed at start):
 import math
 import time
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from .common import (check_overrides, declare_from_table, LoopStatistics, ns_to_stamp,
-                     ParameterGuard, run_node, servo_qos, stamp_to_ns)
+                     ParameterGuard, publish_status, run_node, servo_qos, stamp_to_ns)
 from ..core.config import Config, node_defaults
 from ..core.plant import HammersteinPlant
 
@@ -182,14 +182,7 @@ class PlantSimulatorNode(Node):
                       missed_samples=self.missed, miss_fraction=self.missed / samples,
                       stale_commands=self.stale_commands,
                       nonfinite_commands=self.nonfinite_commands, **s)
-        status = DiagnosticStatus(level=level, name=f'{self.get_name()}: servo loop',
-                                  message=message, hardware_id=self.get_namespace())
-        status.values = [KeyValue(key=k, value=f'{v:.6g}' if isinstance(v, float) else str(v))
-                         for k, v in values.items()]
-        msg = DiagnosticArray()
-        msg.header.stamp = self.get_clock().now().to_msg()
-        msg.status = [status]
-        self.diag_pub.publish(msg)
+        publish_status(self, self.diag_pub, 'servo loop', level, message, values)
 
     def close(self):
         """Stop the realtime loop."""
