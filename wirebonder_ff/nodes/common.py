@@ -342,14 +342,56 @@ def check_overrides(node, table, extra=()):
     return unknown
 
 
+def take(subscription):
+    """
+    Take one waiting message from a subscription without the executor.
+
+    Returns
+    -------
+    object or None
+        The message, or None if none is waiting (costs about 2 us).
+
+    """
+    with subscription.handle:
+        got = subscription.handle.take_message(subscription.msg_type, False)
+    return None if got is None else got[0]
+
+
+def poll_loop(pollers, executor, spin_period=0.005, idle_sleep=2e-5):
+    """
+    Serve realtime servo paths by polling, the executor only in between.
+
+    rclpy's executor costs about 0.2 ms per wake-up (it rebuilds its wait set),
+    a fifth of a 1 kHz period. Here each ``poll()`` takes its messages directly
+    (:func:`take`) and keeps its own deadlines; it returns True when it did work.
+    When nothing is due, the executor runs the other callbacks (services,
+    parameters, timers) once every ``spin_period`` without waiting, otherwise
+    the loop sleeps ``idle_sleep``.
+    """
+    import rclpy
+    last_spin = time.monotonic()
+    while rclpy.ok():
+        worked = False
+        for poll in pollers:
+            worked = poll() or worked
+        if worked:
+            continue
+        now = time.monotonic()
+        if now - last_spin >= spin_period:
+            executor.spin_once(timeout_sec=0.0)
+            last_spin = now
+        else:
+            time.sleep(idle_sleep)
+
+
 def run_nodes(factories, args=None, background=()):
     """
     Run nodes until SIGINT or SIGTERM.
 
     The nodes of ``factories`` share one single-threaded executor on the main
-    thread (the servo path: no thread hand-over per sample); a node with a
-    ``main_loop(executor)`` method (the realtime plant) drives that executor
-    itself. The nodes of ``background`` (the learner, whose service calls run
+    thread (the servo path: no thread hand-over per sample); nodes with a
+    ``poll()`` method (plant and controller in realtime mode) are served by
+    :func:`poll_loop` instead. The nodes of ``background`` (the learner, whose service calls run
     long) get a multi-threaded executor on a thread of their own. rclpy's own
     signal handler is off: both signals raise KeyboardInterrupt in the main
     thread, whose executor waits are bounded, so the nodes (and any loop of
@@ -402,9 +444,9 @@ def run_nodes(factories, args=None, background=()):
             for node in back_nodes:
                 back.add_node(node)
             threading.Thread(target=back.spin, daemon=True, name='background').start()
-        loops = [n for n in nodes if hasattr(n, 'main_loop')]
-        if loops:
-            loops[0].main_loop(executor)
+        pollers = [n.poll for n in nodes if getattr(n, 'poll', None) is not None]
+        if pollers:
+            poll_loop(pollers, executor)
         while rclpy.ok():  # a bounded wait, so the signal handler gets to run
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):

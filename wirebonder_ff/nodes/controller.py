@@ -31,7 +31,8 @@ from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import Trigger
 
 from .common import (check_overrides, declare_from_table, LoopStatistics, ParameterGuard,
-                     publish_status, record_qos, run_node, servo_qos, stamp_to_ns, yaml_reply)
+                     publish_status, record_qos, run_node, servo_qos, stamp_to_ns, take,
+                     yaml_reply)
 from ..core.config import gains_from, task_from
 from ..core.feedback import DiscreteFeedback
 from ..core.reference import task_reference
@@ -181,8 +182,10 @@ class ControllerNode(Node):
         self.monitor_pubs = [self.create_publisher(Float64, topic, 10)
                              for topic in ('reference', 'tracking_error', 'feedforward')]
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
-        self.create_subscription(JointState, 'encoder', self._on_encoder, qos,
-                                 callback_group=group)
+        self._encoder_sub = self.create_subscription(JointState, 'encoder', self._on_encoder,
+                                                     qos, callback_group=group)
+        if self.mode == 'realtime':
+            self.poll = self._poll  # run_nodes serves it with poll_loop
         self.create_service(Trigger, '~/start_trial', self._start_trial,
                             callback_group=group)
         self.create_timer(0.25, self._watchdog, callback_group=group)
@@ -271,6 +274,16 @@ class ControllerNode(Node):
                 self._monitor_sample(k)
             if not servo.active:
                 self._finish_trial()
+
+    def _poll(self):
+        """Take and answer waiting encoder samples (realtime); True if any."""
+        msg = take(self._encoder_sub)
+        if msg is None:
+            return False
+        while msg is not None:
+            self._on_encoder(msg)
+            msg = take(self._encoder_sub)
+        return True
 
     def _watchdog(self):
         """Abort a trial whose encoder samples stopped coming (plant gone or stalled)."""

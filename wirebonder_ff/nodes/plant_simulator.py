@@ -17,10 +17,10 @@ Modes (parameter ``mode``, fixed at start):
   Ts``, never a drifting timer) applies the newest command (zero-order hold) at
   every sample; a sample whose command (stamped for the previous sample) has not
   arrived by its deadline is counted late, and the newest command that did arrive
-  (an answer to an older sample) is held. The
-  loop runs on the main thread and drives the node's single-threaded executor
-  between deadlines (incoming commands, diagnostics), so no second Python thread
-  competes with it for the interpreter. A sample counts as missed when it was
+  (an answer to an older sample) is held. The loop polls the command
+  subscription directly on the main thread (no executor wake-up per sample, no
+  second Python thread competing for the interpreter) and runs the executor for
+  services and timers in between. A sample counts as missed when it was
   late or the loop woke more than half a period after its deadline.
 """
 
@@ -34,7 +34,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from .common import (check_overrides, declare_from_table, LoopStatistics, ns_to_stamp,
-                     ParameterGuard, publish_status, run_node, servo_qos, stamp_to_ns)
+                     ParameterGuard, publish_status, run_node, servo_qos, stamp_to_ns, take)
 from ..core.config import Config, node_defaults
 from ..core.plant import HammersteinPlant
 
@@ -70,20 +70,21 @@ class PlantSimulatorNode(Node):
         self.encoder_pub = self.create_publisher(JointState, 'encoder', qos)
         self.clock_pub = self.create_publisher(Clock, 'clock', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
-        self.create_subscription(JointState, 'current_command', self._on_command, qos,
-                                 callback_group=servo)
+        self._command_sub = self.create_subscription(JointState, 'current_command',
+                                                     self._on_command, qos, callback_group=servo)
         self._encoder = JointState()
         self._encoder.name = ['x']
         self._clock_msg = Clock()
         self.create_timer(self.values['diagnostics_period'], self._publish_diagnostics,
                           callback_group=MutuallyExclusiveCallbackGroup())
-        self._stop = False
         if self.mode == 'lockstep':
             self.create_timer(self.values['heartbeat'], self._heartbeat, callback_group=servo)
             self._last_publish = time.monotonic()
             self._publish_sample()
         else:
-            self.main_loop = self._realtime_loop  # run_nodes hands it the executor
+            self._next_deadline = None
+            self._u_applied = 0.0
+            self.poll = self._realtime_poll  # run_nodes serves it with poll_loop
         self.get_logger().info(
             f'plant_simulator ready: mode {self.mode}, {params.servo_rate_hz:g} Hz, '
             f'm {params.mass:g} kg, Kf {params.motor_constant:g} N/A, '
@@ -128,44 +129,45 @@ class PlantSimulatorNode(Node):
             self._publish_sample()
 
     # -- realtime -------------------------------------------------------------------
-    def _realtime_loop(self, executor, spin_margin=4e-4):
+    def _realtime_poll(self):
         """
-        Serve samples on absolute deadlines until shutdown.
+        Serve the realtime loop: take commands, run the sample that is due.
 
-        Between deadlines the executor runs callbacks with a bounded wait that
-        ends ``spin_margin`` before the next deadline; the last stretch is a
-        busy wait on the monotonic clock.
+        Called in a tight loop by :func:`.common.poll_loop`; returns True when it
+        did work. Deadlines are absolute (``next += Ts`` on the monotonic clock).
         """
-        import rclpy
-        period = self.period
-        next_deadline = time.monotonic() + period
-        u_applied = 0.0
-        self._publish_sample()
-        context = self.context
-        while not self._stop and rclpy.ok(context=context):
-            remaining = next_deadline - time.monotonic()
-            if remaining > spin_margin + 5e-5:
-                executor.spin_once(timeout_sec=remaining - spin_margin)
-                continue
-            while time.monotonic() < next_deadline:
-                pass
-            now = time.monotonic()
-            self.stats.tick(now)
-            overrun = now - next_deadline > 0.5 * period
-            self.overruns += overrun
-            latest = self._latest
-            late = latest is None or latest[0] != self.plant.sample * self.period_ns
-            if latest is not None:
-                u_applied = latest[1]  # zero-order hold of the newest command
-                if not late:
-                    self.stats.latency(latest[2] - (next_deadline - period))
-            self.late_samples += late
-            self.missed += late or overrun
-            self.plant.advance(u_applied)
+        worked = False
+        msg = take(self._command_sub)
+        while msg is not None:
+            self._on_command(msg)
+            worked = True
+            msg = take(self._command_sub)
+        now = time.monotonic()
+        if self._next_deadline is None:
+            self._next_deadline = now + self.period
             self._publish_sample()
-            next_deadline += period
-            if now - next_deadline > 10 * period:  # far behind: resynchronise
-                next_deadline = now + period
+            return True
+        if now < self._next_deadline:
+            return worked
+        period = self.period
+        deadline = self._next_deadline
+        self.stats.tick(now)
+        overrun = now - deadline > 0.5 * period
+        self.overruns += overrun
+        latest = self._latest
+        late = latest is None or latest[0] != self.plant.sample * self.period_ns
+        if latest is not None:
+            self._u_applied = latest[1]  # zero-order hold of the newest command
+            if not late:
+                self.stats.latency(latest[2] - (deadline - period))
+        self.late_samples += late
+        self.missed += late or overrun
+        self.plant.advance(self._u_applied)
+        self._publish_sample()
+        self._next_deadline = deadline + period
+        if now - self._next_deadline > 10 * period:  # far behind: resynchronise
+            self._next_deadline = now + period
+        return True
 
     # -- diagnostics ----------------------------------------------------------------
     def _publish_diagnostics(self):
@@ -186,7 +188,7 @@ class PlantSimulatorNode(Node):
 
     def close(self):
         """Stop the realtime loop."""
-        self._stop = True
+        self.poll = None
 
 
 def main(args=None):
