@@ -98,7 +98,7 @@ def test_loop_realtime_runs():
     _check_keys(result, ('samples', 'deadline_miss_fraction', 'period_jitter_us_p50',
                          'period_jitter_us_p99', 'period_jitter_us_max', 'latency_us_p99'))
     assert result['samples'] > 0
-    # (late + missed) / samples: a sample both late and missed counts twice.
+    # <= 1 with the plant's missed_samples; late + overruns (older plants) may count twice.
     assert 0.0 <= result['deadline_miss_fraction'] <= 2.0
 
 

@@ -6,36 +6,47 @@ executable). Every subcommand prints human-readable progress lines and, as the
 very last line of stdout, one JSON object with its figures:
 
 ``noilc --samples N [--repeats R] [--sweep]``
-    One NOILC update (:class:`~wirebonder_ff.core.noilc.NoilcSolver`) of the
-    default configuration's ``SP_hat`` on random but smooth signals of N samples:
-    ``samples``, ``setup_seconds``, ``seconds`` (median of the repeats),
-    ``peak_rss_mb`` and the memory of the update phase, and, for N <= 4000,
+    NOILC updates of N samples with the solver the learner builds for the default
+    configuration (nominal ``SP_hat``, gains, ``ilc.*``, the task's settle as end
+    window), on random but smooth signals: ``samples``, ``setup_seconds``,
+    ``first_update_seconds``, ``seconds`` (median of the repeats after the first),
+    ``peak_rss_mb``, the bytes the update allocates per sample
+    (``update_alloc_bytes_per_sample``, from tracemalloc) and, for N <= 4000,
     ``max_rel_error_vs_lifted`` against the dense lifted solution.
 ``fit --samples N [--grid P] [--sweep]``
     The control-relevant Wiener fit (:func:`~wirebonder_ff.core.wiener.fit_wiener`)
     on synthetic data (the training task repeated to N samples, the true Wiener
     feedforward plus filtered noise): ``samples``, ``seconds``, ``cost`` and
     ``grid_cost_ratio``, the fit's cost over the best cost of a dense
-    (phi, theta2) grid at the fit's theta1 (a global grid, then a zoom around its
-    best point).
+    (phi, theta2) grid at the fit's theta1 (a global P x P grid over the fit's
+    search range, then a zoom around its best point); <= 1 means no grid point
+    beats the fit.
 ``loop --mode lockstep --seconds S [--bringup] [--monitoring on|off|both]``
-    ``raw_round_trip_hz`` of a plain rclpy ping-pong between two processes (same
-    message type and QoS as the servo topics, measured before and after the node
-    set in the same run), ``loop_hz`` of the real node set (three processes from
-    the install tree, trials of the default task, samples over the controller's
-    ``wall_seconds``), their ``ratio``; with ``--bringup`` also the one-process
-    ``bringup`` (``bringup_loop_hz``).
+    ``raw_round_trip_hz`` of a plain rclpy ping-pong between two processes (the
+    servo topics' message type and QoS, single-threaded executors), ``loop_hz`` of
+    the real node set (three processes from the install tree, trials of the default
+    task, samples over the controller's ``wall_seconds``), their ``ratio``. Bursts
+    of the ping-pong alternate with the node set's trials in rounds of about 2 s,
+    so both are measured under the same machine load; with ``--bringup`` also the
+    one-process ``bringup`` (``bringup_loop_hz``), with ``--monitoring both`` also
+    ``monitoring.publish`` false (``loop_hz_monitoring_off``).
 ``loop --mode realtime --rate HZ --seconds S [--trials]``
-    The node set in realtime mode at HZ: ``samples``, ``deadline_miss_fraction``,
-    ``period_jitter_us_p50/p99/max`` and ``latency_us_p99`` from the plant's
-    ``diagnostics`` (the difference of two snapshots, so start-up is excluded).
+    The node set in realtime mode at HZ (the controller regulating, or running
+    trials back to back): ``samples``, ``deadline_miss_fraction`` (the plant's
+    missed samples: late or overrun, each sample once), ``period_jitter_us_p50/p99/
+    max`` and ``latency_us_p99`` from the plant's ``diagnostics`` (differences of
+    two snapshots, so start-up is excluded), and the round-trip times of the raw
+    ping-pong with the realtime QoS for comparison.
 
 ``--sweep`` (noilc, fit) runs N = 1e4, 1e5, 1e6, each in a fresh process, and
-reports how the time per sample grows. Every process that talks DDS runs with
-``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` on a domain id of its own (reserved
-like the test harness does, so runs never see each other), and every process a
-benchmark starts is ended again by its process group, also on errors.
-Benchmarks are never timed assertions of the test suite.
+reports how the time per sample grows. Every result carries
+``other_processes_cpu_cores``, the CPU the rest of the machine used meanwhile
+(the figures are only comparable on a quiet machine). Every process that talks
+DDS runs with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` on a domain id of its
+own (reserved with the lock files of the test harness, so runs never see each
+other), and every process a benchmark starts is ended again by its process
+group, also on errors and on SIGTERM. Benchmarks are never timed assertions of
+the test suite.
 """
 
 import argparse
@@ -95,9 +106,41 @@ def _finite(value):
     return value if math.isfinite(value) else None
 
 
-def _machine():
-    load = os.getloadavg()
-    return {'cpu_count': os.cpu_count(), 'load_average_1min': round(load[0], 2)}
+def _cpu_snapshot():
+    """Busy CPU seconds of the machine and of this process with its ended children."""
+    busy = None
+    try:
+        with open('/proc/stat', encoding='ascii') as handle:
+            fields = [int(v) for v in handle.readline().split()[1:]]
+        # user nice system idle iowait irq softirq steal ...: all but idle and iowait
+        busy = (sum(fields[:8]) - fields[3] - fields[4]) / os.sysconf('SC_CLK_TCK')
+    except (OSError, ValueError, IndexError):
+        pass
+    own = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
+        usage = resource.getrusage(who)
+        own += usage.ru_utime + usage.ru_stime
+    return time.monotonic(), busy, own
+
+
+_START = _cpu_snapshot()
+
+
+def _machine(start=None):
+    """
+    Describe the machine during the run: cores, load, and how busy other processes were.
+
+    ``other_processes_cpu_cores`` is the CPU time the whole machine spent minus what
+    this process and the processes it started (once ended) spent, per wall second:
+    0 on a quiet machine, up to the number of cores when others compete for it.
+    """
+    wall0, busy0, own0 = start or _START
+    wall1, busy1, own1 = _cpu_snapshot()
+    out = {'cpu_count': os.cpu_count(), 'load_average_1min': round(os.getloadavg()[0], 2)}
+    if busy0 is not None and busy1 is not None and wall1 > wall0:
+        out['other_processes_cpu_cores'] = round(
+            max((busy1 - busy0) - (own1 - own0), 0.0) / (wall1 - wall0), 2)
+    return out
 
 
 # -- memory --------------------------------------------------------------------------
@@ -179,8 +222,9 @@ def lifted_noilc(solver, error, feedforward):
 
     ``f = argmin we ||b - G f||^2 + wf f^T W f`` with ``b = e + G f_j``, G the lower
     triangular Toeplitz matrix of the Markov parameters of the solver's SP_hat and
-    ``W = diag(w)``, ``w = 1`` except ``end_weight`` over the last ``end_samples``
-    samples, exactly as the solver defines the weights. In the scaled form
+    ``W = diag(w)``, ``w = 1`` except over the last ``end_samples`` samples, where
+    it is the solver's ``window_weights()`` (``end_weight``, ramped in), exactly as
+    the solver defines the weights. In the scaled form
     ``(Gs^T Gs + lam W) f = Gs^T bs`` (``Gs = G / sigma``, ``bs = b / sigma``,
     ``lam = wf / (we sigma^2)``), solved by Cholesky with two steps of iterative
     refinement on the residual of the stacked least-squares problem
@@ -210,7 +254,9 @@ def lifted_noilc(solver, error, feedforward):
     sigma = solver.sp.gain_scale
     w = np.ones(n)
     if solver.end_samples:
-        w[max(n - solver.end_samples, 0):] = solver.end_weight
+        window = solver.window_weights() if hasattr(solver, 'window_weights') else \
+            np.full(solver.end_samples, solver.end_weight)
+        w[max(n - window.size, 0):] = window[max(window.size - n, 0):]
     lam = solver.wf / (solver.we * sigma ** 2)
     gs = g / sigma
     bs = (e + g @ f_j) / sigma
@@ -222,27 +268,34 @@ def lifted_noilc(solver, error, feedforward):
 
 
 def _noilc_solver(config_path):
+    """Build the NOILC solver the learner builds for the configuration's task and loop."""
     from .core.config import load_config
-    from .core.noilc import NoilcSolver
-    from .core.sensitivity import ProcessSensitivity
+    from .core.learning import FeedforwardLearner
 
     cfg = load_config(config_path)
-    sp = ProcessSensitivity.from_models(cfg.nominal_model, cfg.gains)
-    learner = cfg['ilc_learner']
-    end = cfg.task.settle_samples(sp.sample_time)
-    return NoilcSolver(sp, learner['ilc.wf_relative'], learner['ilc.we'], end_samples=end)
+    learner_cfg = cfg['ilc_learner']
+    learner = FeedforwardLearner(cfg.nominal_model, learner_cfg['ilc.wf_relative'],
+                                 learner_cfg['ilc.we'])
+    ts = cfg.nominal_model.sample_time
+    _, solver = learner.model(ts, cfg.gains, cfg.task.settle_samples(ts))
+    return solver
 
 
 def bench_noilc(samples, repeats=5, config_path=DEFAULT_CONFIG, seed=0, lifted=None):
     """
     Time and size one NOILC update of ``samples`` samples (see the module docstring).
 
+    The solver is the one the learner builds (:meth:`FeedforwardLearner.model`).
+    ``setup_seconds`` is its construction, ``first_update_seconds`` the first update
+    of this length (which may finish precomputations of the solver), ``seconds`` the
+    median of ``repeats`` further updates, as every later trial of a NOILC run costs.
+
     Parameters
     ----------
     samples : int
         Trial length N.
     repeats : int
-        Timed repeats of ``solver.update`` (the median is reported), >= 1.
+        Timed repeats of ``solver.update`` after the first (the median is reported).
     config_path : str or pathlib.Path
         Configuration (nominal model, gains, ``ilc.*``, task settle).
     seed : int
@@ -259,30 +312,35 @@ def bench_noilc(samples, repeats=5, config_path=DEFAULT_CONFIG, seed=0, lifted=N
     samples = int(samples)
     if samples < 2:
         raise ValueError('--samples must be >= 2')
+    repeats = max(int(repeats), 1)
     lifted = samples <= LIFTED_MAX_SAMPLES if lifted is None else lifted
     start_rss = _status_mb('VmRSS')
     t0 = time.perf_counter()
     solver = _noilc_solver(config_path)
     setup = time.perf_counter() - t0
     setup_peak = _peak_rss_mb()
-    _progress(f'noilc: setup {setup:.3f} s (stationary Riccati, end transient of '
-              f'{solver.transient} samples, end_samples {solver.end_samples}, '
-              f'wf_relative {solver.wf_relative:g})')
+    _progress(f'noilc: solver built in {setup:.3f} s (end window {solver.end_samples} '
+              f'samples, wf_relative {solver.wf_relative:g}, spectral radius of the '
+              f'optimal loop {solver.spectral_radius:.8f})')
     rng = np.random.default_rng(seed)
     ts = solver.sp.sample_time
     e = smooth_signal(samples, rng, 1e-6, ts, 40.0)   # m
     f_j = smooth_signal(samples, rng, 1.0, ts, 20.0)  # A
+    t0 = time.perf_counter()
+    result = solver.update(e, f_j)
+    first = time.perf_counter() - t0
+    _progress(f'noilc: first update of {samples} samples: {first:.4f} s (time-varying end '
+              f'transient of {result.transient} samples)')
     baseline = _status_mb('VmRSS')
     reset = _reset_peak_rss()
     times = []
-    result = None
-    for i in range(max(int(repeats), 1)):
+    for i in range(repeats):
         t0 = time.perf_counter()
         result = solver.update(e, f_j)
         times.append(time.perf_counter() - t0)
-        _progress(f'noilc: update {i + 1}/{repeats} of {samples} samples: {times[-1]:.4f} s')
+        _progress(f'noilc: update {i + 1}/{repeats}: {times[-1]:.4f} s')
     update_peak = _peak_rss_mb()
-    # The heap keeps what the setup freed, so RSS hardly moves for small N: the bytes
+    # The heap keeps what was freed before, so RSS hardly moves for small N: the bytes
     # the update allocates (numpy reports its buffers to tracemalloc) show O(N) directly.
     tracemalloc.start()
     tracemalloc.reset_peak()
@@ -291,18 +349,16 @@ def bench_noilc(samples, repeats=5, config_path=DEFAULT_CONFIG, seed=0, lifted=N
     tracemalloc.stop()
     out = {'benchmark': 'noilc', 'samples': samples,
            'seconds': statistics.median(times), 'seconds_min': min(times),
-           'repeats': len(times), 'setup_seconds': setup,
-           'transient_samples': solver.transient,
-           'peak_rss_mb': max(setup_peak, update_peak),
-           'setup_peak_rss_mb': setup_peak,
+           'repeats': len(times), 'setup_seconds': setup, 'first_update_seconds': first,
+           'transient_samples': int(result.transient),
+           'peak_rss_mb': max(setup_peak, update_peak, _peak_rss_mb()),
            'start_rss_mb': start_rss,
            'update_alloc_peak_mb': traced_peak / 2 ** 20,
            'update_alloc_bytes_per_sample': traced_peak / samples}
     if reset and baseline is not None:
         increment = max(update_peak - baseline, 0.0)
         out.update(update_baseline_rss_mb=baseline, update_peak_rss_mb=update_peak,
-                   update_rss_increment_mb=increment,
-                   update_bytes_per_sample=increment * 2 ** 20 / samples)
+                   update_rss_increment_mb=increment)
     if lifted:
         t0 = time.perf_counter()
         oracle = lifted_noilc(solver, e, f_j)
@@ -313,7 +369,8 @@ def bench_noilc(samples, repeats=5, config_path=DEFAULT_CONFIG, seed=0, lifted=N
                   f'{time.perf_counter() - t0:.2f} s): max relative error {err:.3g}')
     out.update(_machine())
     _progress(f'noilc: {samples} samples: {out["seconds"]:.4f} s per update (median of '
-              f'{len(times)}), peak RSS {out["peak_rss_mb"]:.1f} MiB')
+              f'{len(times)}; first {first:.4f} s), peak RSS {out["peak_rss_mb"]:.1f} MiB, '
+              f'update allocates {out["update_alloc_bytes_per_sample"]:.0f} B/sample')
     return out
 
 
@@ -373,8 +430,13 @@ def fit_data(config, samples, seed=1, noise_std=0.02, noise_cutoff_hz=200.0):
     return r, f_true + noise, {'theta': theta.tolist(), 'phi': float(plant.i_max)}
 
 
-def _landscape(sp, f_target, r, theta1, phis, theta2s, threads=2, max_elements=20_000_000):
-    """``cost_landscape`` in blocks (bounded memory), blocks on a small thread pool."""
+def _landscape(sp, f_target, r, theta1, phis, theta2s, threads=2, max_elements=500_000):
+    """
+    ``cost_landscape`` in small blocks on a small thread pool (sosfilt releases the GIL).
+
+    Blocks of about ``max_elements`` values keep the temporaries in cache and off the
+    page-fault path: 2 to 5 times faster than whole-grid arrays here.
+    """
     from concurrent.futures import ThreadPoolExecutor
 
     from .core.wiener import cost_landscape
@@ -530,9 +592,9 @@ def _sweep(name, extra):
         _progress(f'{name} sweep: {g["from"]} -> {g["to"]} samples: time x '
                   f'{g["seconds_ratio"]:.2f}, time per sample x '
                   f'{g["seconds_per_sample_ratio"]:.2f} (1.0 = linear)')
-    keys = ('samples', 'seconds', 'setup_seconds', 'peak_rss_mb', 'update_rss_increment_mb',
-            'update_alloc_peak_mb', 'update_alloc_bytes_per_sample', 'cost',
-            'grid_cost_ratio')
+    keys = ('samples', 'seconds', 'setup_seconds', 'first_update_seconds', 'peak_rss_mb',
+            'update_rss_increment_mb', 'update_alloc_peak_mb', 'update_alloc_bytes_per_sample',
+            'transient_samples', 'cost', 'grid_cost_ratio')
     table = [{k: run[k] for k in keys if k in run} for run in runs]
     for row in table:
         _progress(f'{name} sweep: ' + ', '.join(f'{k} {v:.4g}' for k, v in row.items()))
@@ -560,6 +622,16 @@ def _end_group(proc, grace=(5.0, 3.0)):
         pass
     with contextlib.suppress(subprocess.TimeoutExpired):
         proc.wait(timeout=5.0)
+
+
+def _process_cpu_seconds(pid):
+    """User + system CPU seconds of a running process (from /proc), or None."""
+    try:
+        with open(f'/proc/{pid}/stat', encoding='ascii') as handle:
+            fields = handle.read().rsplit(')', 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf('SC_CLK_TCK')
+    except (OSError, ValueError, IndexError):
+        return None
 
 
 class _Processes:
@@ -596,6 +668,11 @@ class _Processes:
             if proc.poll() is not None:
                 raise RuntimeError(f'{proc.bench_name} exited ({proc.returncode}):\n'
                                    f'{self.log(proc.bench_name)}')
+
+    def cpu_seconds(self):
+        """Return ``{name: CPU seconds so far}`` of the running processes."""
+        return {p.bench_name: _process_cpu_seconds(p.pid) for p in self.procs
+                if p.poll() is None}
 
     def stop(self):
         """End every process (all get SIGINT first, then each is ended for good)."""
@@ -760,7 +837,16 @@ def _write_params(path, config_path, plant=None, controller=None, learner=None):
 
 # -- loop: raw ping-pong -------------------------------------------------------------
 def _pingpong_main(args):
-    """Hidden subcommand: one side of the raw rclpy ping-pong (``echo`` or ``drive``)."""
+    """
+    Run one side of the raw rclpy ping-pong (hidden subcommand ``_pingpong``).
+
+    ``echo`` answers every ``encoder`` sample with a ``current_command`` of the same
+    stamp. ``drive`` publishes sample k, waits for its answer, publishes k + 1; it
+    measures bursts of ``--seconds`` (after ``--warmup``) and prints one JSON line
+    per burst: one burst, or with ``--commands`` one per ``run SECONDS`` line read
+    from stdin (until ``quit`` or end of input), so bursts can alternate with other
+    measurements while the processes stay matched.
+    """
     import rclpy
     from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
                                  SingleThreadedExecutor)
@@ -771,7 +857,8 @@ def _pingpong_main(args):
     rclpy.init()
     node = rclpy.create_node(f'pingpong_{args.role}')
     qos = servo_qos(args.qos)
-    state = {'k': 0, 'sent': 0.0, 'first': None, 'start': None, 'k0': 0, 'end': None}
+    state = {'k': 0, 'sent': 0.0, 'first': None, 'start': None, 'k0': 0, 'end': 0.0,
+             'seconds': args.seconds}
     period_ns = 500_000
     msg = JointState()
     msg.name = ['x']
@@ -799,11 +886,13 @@ def _pingpong_main(args):
                 return
             now = time.monotonic()
             state['k'] += 1
+            if state['start'] is not None:
+                rtts.append(now - state['sent'])
             if state['first'] is None:
                 state['first'] = now
             elif state['start'] is None and now - state['first'] >= args.warmup:
                 state['start'], state['k0'] = now, state['k']
-            elif state['start'] is not None and now - state['start'] >= args.seconds:
+            elif state['start'] is not None and now - state['start'] >= state['seconds']:
                 state['end'] = now
                 return
             send()
@@ -824,21 +913,40 @@ def _pingpong_main(args):
     else:
         executor = SingleThreadedExecutor()
     executor.add_node(node)
+
+    rtts = []
+
+    def burst(seconds):
+        state.update(first=None, start=None, end=None, seconds=seconds, sent=0.0)
+        rtts.clear()
+        deadline = time.monotonic() + seconds + args.warmup + 60.0
+        while state['end'] is None and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.1)
+        if state['end'] is None:
+            return {'error': 'no round trips'}
+        trips = state['k'] - state['k0']
+        span = state['end'] - state['start']
+        out = {'round_trips': trips, 'seconds': span, 'round_trip_hz': trips / span}
+        if rtts:
+            us = np.asarray(rtts) * 1e6
+            out.update(rtt_us_p50=float(np.percentile(us, 50)),
+                       rtt_us_p99=float(np.percentile(us, 99)), rtt_us_max=float(us.max()))
+        return out
+
     try:
         if args.role == 'echo':
             while rclpy.ok():  # spin_once: the events executor's spin() ignores SIGINT
                 executor.spin_once(timeout_sec=0.1)
             return 0
-        deadline = time.monotonic() + args.seconds + args.warmup + 60.0
-        while state['end'] is None and time.monotonic() < deadline:
-            executor.spin_once(timeout_sec=0.1)
-        if state['end'] is None:
-            print(json.dumps({'error': 'no round trips'}), flush=True)
-            return 1
-        trips = state['k'] - state['k0']
-        seconds = state['end'] - state['start']
-        print(json.dumps({'round_trips': trips, 'seconds': seconds,
-                          'round_trip_hz': trips / seconds}), flush=True)
+        if not args.commands:
+            result = burst(args.seconds)
+            print(json.dumps(result), flush=True)
+            return 0 if 'error' not in result else 1
+        for line in sys.stdin:
+            words = line.split()
+            if not words or words[0] == 'quit':
+                break
+            print(json.dumps(burst(float(words[1]))), flush=True)
         return 0
     except (KeyboardInterrupt, ExternalShutdownException):
         return 0
@@ -847,25 +955,6 @@ def _pingpong_main(args):
         node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
-
-
-def _raw_round_trip(seconds, executor='single', qos='lockstep'):
-    """Measure the round trips per second of a plain rclpy ping-pong of two processes."""
-    with _RosPhase('raw') as phase:
-        base = [sys.executable, '-m', 'wirebonder_ff.benchmarks', '_pingpong',
-                '--executor', executor, '--qos', qos]
-        phase.procs.start(base + ['--role', 'echo'], 'echo')
-        drive = phase.procs.start(base + ['--role', 'drive', '--seconds', seconds],
-                                  'drive', stdout=subprocess.PIPE)
-        try:
-            out, _ = drive.communicate(timeout=seconds + 90.0)
-        except subprocess.TimeoutExpired:
-            raise RuntimeError(f'the ping-pong did not finish{phase._logs()}') from None
-        text = (out or b'').decode(errors='replace')
-        result = _last_json(text)
-        if 'round_trip_hz' not in result:
-            raise RuntimeError(f'the ping-pong failed: {text[-3000:]}{phase._logs()}')
-        return result
 
 
 def _last_json(text):
@@ -879,18 +968,68 @@ def _last_json(text):
     return {}
 
 
+class _RawPingPong:
+    """
+    The raw ping-pong, two plain rclpy processes on a domain of their own.
+
+    :meth:`burst` measures the round trip rate for some seconds and returns it, so
+    raw bursts can alternate with the node set in the same run.
+    """
+
+    def __init__(self, phase, executor='single', qos='lockstep'):
+        base = [sys.executable, '-m', 'wirebonder_ff.benchmarks', '_pingpong',
+                '--executor', executor, '--qos', qos]
+        self.phase = phase
+        phase.procs.start(base + ['--role', 'echo'], 'echo')
+        self.drive = subprocess.Popen(
+            [str(c) for c in base + ['--role', 'drive', '--commands', '--warmup', 0.2]],
+            env=phase.env, cwd=str(REPO_ROOT), stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+        self.drive.bench_name = 'drive'
+        phase.procs.procs.append(self.drive)
+        self.bursts = []
+
+    def burst(self, seconds, record=True):
+        """Measure for ``seconds``; return round trips per second."""
+        self.drive.stdin.write(f'run {seconds}\n')
+        self.drive.stdin.flush()
+        line = self.drive.stdout.readline()  # the drive gives up after 60 s itself
+        result = _last_json(line)
+        if 'round_trip_hz' not in result:
+            raise RuntimeError(f'the raw ping-pong failed: {line!r}{self.phase._logs()}')
+        if record:
+            self.bursts.append((result['round_trips'], result['seconds']))
+        self.last = result
+        return result['round_trip_hz']
+
+    def rate(self, bursts=None):
+        """Round trips per second over the recorded bursts (or the given ones)."""
+        bursts = self.bursts if bursts is None else bursts
+        return sum(n for n, _ in bursts) / sum(s for _, s in bursts)
+
+
+def _raw_round_trip(seconds, executor='single', qos='lockstep'):
+    """Measure the round trips per second of a plain rclpy ping-pong of two processes."""
+    with _RosPhase('raw') as phase:
+        raw = _RawPingPong(phase, executor, qos)
+        raw.burst(0.5, record=False)
+        raw.burst(seconds)
+        return raw.last
+
+
 # -- loop: the node set --------------------------------------------------------------
-def _lockstep_node_set(executables, config_path, seconds, monitoring):
-    """Measure the servo loop's samples per second over trials of the task (lockstep)."""
-    from std_msgs.msg import Float64MultiArray
-    from std_srvs.srv import Trigger
-    import yaml
+class _LockstepNodeSet:
+    """The node set in lockstep mode; :meth:`run_for` runs trials and counts samples."""
 
-    from .nodes.common import record_qos
-    from .nodes.controller import record_from_message
+    def __init__(self, phase, executables, config_path, monitoring):
+        from std_msgs.msg import Float64MultiArray
+        from std_srvs.srv import Trigger
 
-    label = '+'.join(executables)
-    with _RosPhase('lockstep') as phase:
+        from .nodes.common import record_qos
+        from .nodes.controller import record_from_message
+
+        self.phase = phase
+        self.label = '+'.join(executables)
         params = _write_params(phase.log_dir / 'params.yaml', config_path,
                                plant={'mode': 'lockstep'},
                                controller={'mode': 'lockstep',
@@ -899,47 +1038,59 @@ def _lockstep_node_set(executables, config_path, seconds, monitoring):
         for exe in executables:
             phase.procs.start(_node_command(exe, params), exe)
         node = phase.start_ros()
-        records = {}
+        self.records = {}
 
         def on_record(msg):
             rec = record_from_message(msg)
-            records[rec.meta.get('trial_id')] = rec
+            self.records[rec.meta.get('trial_id')] = rec
 
         node.create_subscription(Float64MultiArray, 'trial/record', on_record, record_qos())
-        start = node.create_client(Trigger, 'controller/start_trial')
-        phase.spin_until(start.service_is_ready, 60.0, f'{label}: controller/start_trial')
-        trials = []
-        t_phase = time.monotonic()
-        while True:
-            future = start.call_async(Trigger.Request())
-            phase.spin_until(future.done, 30.0, f'{label}: start_trial')
-            resp = future.result()
-            info = yaml.safe_load(resp.message) if resp.message else {}
-            if not resp.success:
-                raise RuntimeError(f'{label}: start_trial refused: {info}')
-            tid = info['trial_id']
-            phase.spin_until(lambda: tid in records, 60.0 + 10.0 * info['duration_s'],
-                             f'{label}: trial {tid} record')
-            rec = records.pop(tid)
-            trials.append((int(rec.meta['samples']), float(rec.meta['wall_seconds'])))
-            measured = trials[1:] or trials
-            if sum(w for _, w in trials[1:]) >= seconds or \
-                    time.monotonic() - t_phase > 3.0 * seconds + 60.0:
-                break
-        samples = sum(n for n, _ in measured)
-        wall = sum(w for _, w in measured)
-        return {'loop_hz': samples / wall, 'trials': len(measured), 'samples': samples,
-                'wall_seconds': wall}
+        self._trigger = Trigger
+        self.start = node.create_client(Trigger, 'controller/start_trial')
+        phase.spin_until(self.start.service_is_ready, 60.0,
+                         f'{self.label}: controller/start_trial')
+        self.trials = []
+
+    def trial(self):
+        """Run one trial; return ``(samples, wall_seconds)`` as the controller measured."""
+        import yaml
+
+        future = self.start.call_async(self._trigger.Request())
+        self.phase.spin_until(future.done, 30.0, f'{self.label}: start_trial')
+        resp = future.result()
+        info = yaml.safe_load(resp.message) if resp.message else {}
+        if not resp.success:
+            raise RuntimeError(f'{self.label}: start_trial refused: {info}')
+        tid = info['trial_id']
+        self.phase.spin_until(lambda: tid in self.records, 60.0 + 10.0 * info['duration_s'],
+                              f'{self.label}: trial {tid} record')
+        rec = self.records.pop(tid)
+        return int(rec.meta['samples']), float(rec.meta['wall_seconds'])
+
+    def run_for(self, seconds):
+        """Run trials until their wall time adds up to ``seconds``; return the rate."""
+        done = []
+        while not done or sum(w for _, w in done) < seconds:
+            done.append(self.trial())
+        self.trials.extend(done)
+        return sum(n for n, _ in done) / sum(w for _, w in done)
 
 
 def bench_lockstep(seconds, bringup=False, monitoring='both', config_path=DEFAULT_CONFIG):
     """
     Measure the lockstep loop through topics against the raw rclpy round trip.
 
+    The raw ping-pong (two plain rclpy processes, JointState both ways, the QoS of
+    ``servo_qos('lockstep')``, single-threaded executors) stays up for the whole run;
+    for every node-set variant, bursts of raw round trips alternate with trials of
+    the node set (rounds of about 2 s each), so that both see the same machine load.
+    A variant's ratio is its samples per second over the raw rate of the bursts
+    interleaved with it.
+
     Parameters
     ----------
     seconds : float
-        Measured time of each part [s].
+        Measured time of each variant, and of the raw bursts beside it [s].
     bringup : bool
         Also measure the one-process ``bringup``.
     monitoring : {'on', 'off', 'both'}
@@ -955,35 +1106,60 @@ def bench_lockstep(seconds, bringup=False, monitoring='both', config_path=DEFAUL
 
     """
     settings = {'on': [True], 'off': [False], 'both': [True, False]}[monitoring]
-    out = {'benchmark': 'loop', 'mode': 'lockstep', 'seconds': float(seconds)}
-    raws = []
-    _progress(f'loop lockstep: raw rclpy ping-pong (2 processes, JointState, lockstep QoS), '
-              f'{seconds:g} s')
-    raws.append(_raw_round_trip(seconds)['round_trip_hz'])
-    _progress(f'loop lockstep: raw round trip {raws[-1]:.1f} Hz')
-    sets = [('', NODES)] + ([('bringup_', ('bringup',))] if bringup else [])
-    for prefix, exes in sets:
-        for mon in settings:
+    rounds = max(2, int(round(seconds / 2.0)))
+    chunk = seconds / rounds
+    out = {'benchmark': 'loop', 'mode': 'lockstep', 'seconds': float(seconds),
+           'rounds': rounds, 'monitoring': settings[0]}
+    variants = [('', NODES, mon) for mon in settings]
+    if bringup:
+        variants += [('bringup_', ('bringup',), mon) for mon in settings]
+    with _RosPhase('raw') as raw_phase:
+        raw = _RawPingPong(raw_phase)
+        _progress('loop lockstep: raw rclpy ping-pong up (2 processes, JointState, lockstep '
+                  f'QoS, single-threaded executors): {raw.burst(0.5, record=False):.1f} Hz')
+        for prefix, exes, mon in variants:
             suffix = '' if mon == settings[0] else f'_monitoring_{"on" if mon else "off"}'
             _progress(f'loop lockstep: {" + ".join(exes)}, monitoring.publish '
-                      f'{str(mon).lower()}, {seconds:g} s of trials')
-            res = _lockstep_node_set(exes, config_path, seconds, mon)
-            out[f'{prefix}loop_hz{suffix}'] = res['loop_hz']
-            out[f'{prefix}trials{suffix}'] = res['trials']
-            _progress(f'loop lockstep: {res["loop_hz"]:.1f} samples/s over {res["trials"]} '
-                      f'trials ({res["samples"]} samples in {res["wall_seconds"]:.2f} s)')
-    _progress(f'loop lockstep: raw rclpy ping-pong again, {seconds:g} s')
-    raws.append(_raw_round_trip(seconds)['round_trip_hz'])
-    _progress(f'loop lockstep: raw round trip {raws[-1]:.1f} Hz')
-    raw = statistics.mean(raws)
-    out['raw_round_trip_hz'] = raw
-    out['raw_round_trip_hz_runs'] = raws
-    out['monitoring'] = settings[0]
-    for key in [k for k in out if 'loop_hz' in k]:
-        out[key.replace('loop_hz', 'ratio')] = out[key] / raw
+                      f'{str(mon).lower()}: {rounds} rounds of {chunk:.3g} s raw, '
+                      f'{chunk:.3g} s of trials')
+            with _RosPhase('lockstep') as phase:
+                nodes = _LockstepNodeSet(phase, exes, config_path, mon)
+                nodes.trial()  # warm-up, not counted
+                first = len(raw.bursts)
+                cpu, raw_cpu = {}, {}
+                for i in range(rounds):
+                    cpu0, t0 = raw_phase.procs.cpu_seconds(), time.monotonic()
+                    raw_hz = raw.burst(chunk)
+                    for name, cores in _cpu_cores(cpu0, raw_phase.procs.cpu_seconds(),
+                                                  time.monotonic() - t0).items():
+                        raw_cpu.setdefault(name, []).append(cores)
+                    cpu0, t0 = phase.procs.cpu_seconds(), time.monotonic()
+                    loop_hz = nodes.run_for(chunk)
+                    for name, cores in _cpu_cores(cpu0, phase.procs.cpu_seconds(),
+                                                  time.monotonic() - t0).items():
+                        cpu.setdefault(name, []).append(cores)
+                    _progress(f'loop lockstep:   round {i + 1}: raw {raw_hz:.1f} Hz, loop '
+                              f'{loop_hz:.1f} Hz ({loop_hz / raw_hz:.3f})')
+            samples = sum(n for n, _ in nodes.trials)
+            wall = sum(w for _, w in nodes.trials)
+            loop_hz = samples / wall
+            raw_hz = raw.rate(raw.bursts[first:])
+            out[f'{prefix}loop_hz{suffix}'] = loop_hz
+            out[f'{prefix}raw_round_trip_hz{suffix}'] = raw_hz
+            out[f'{prefix}ratio{suffix}'] = loop_hz / raw_hz
+            out[f'{prefix}trials{suffix}'] = len(nodes.trials)
+            out[f'{prefix}process_cpu_cores{suffix}'] = {
+                name: round(statistics.mean(v), 3) for name, v in cpu.items()}
+            out[f'{prefix}raw_rtt_us_p99{suffix}'] = raw.last.get('rtt_us_p99')
+            out[f'{prefix}raw_process_cpu_cores{suffix}'] = {
+                name: round(statistics.mean(v), 3) for name, v in raw_cpu.items()}
+            _progress(f'loop lockstep: {loop_hz:.1f} samples/s over {len(nodes.trials)} trials '
+                      f'({samples} samples in {wall:.2f} s), raw beside it {raw_hz:.1f} Hz, '
+                      f'ratio {loop_hz / raw_hz:.3f}')
+    out['raw_round_trip_hz_all'] = raw.rate()
     out.update(_machine())
     _progress(f'loop lockstep: ratio {out["ratio"]:.3f} (loop {out["loop_hz"]:.1f} Hz / raw '
-              f'{raw:.1f} Hz; target >= 0.7)')
+              f'{out["raw_round_trip_hz"]:.1f} Hz; target >= 0.7)')
     return out
 
 
@@ -1000,6 +1176,12 @@ def _diagnostics_of(msg, prefix):
             values['_received'] = time.monotonic()
             return values
     return None
+
+
+def _cpu_cores(before, after, seconds):
+    """CPU cores each process used between two :meth:`_Processes.cpu_seconds` snapshots."""
+    return {name: round((after[name] - before[name]) / seconds, 3) for name in before
+            if before[name] is not None and after.get(name) is not None and seconds > 0}
 
 
 def bench_realtime(rate, seconds, trials=False, config_path=DEFAULT_CONFIG, warmup=2.0):
@@ -1031,6 +1213,14 @@ def bench_realtime(rate, seconds, trials=False, config_path=DEFAULT_CONFIG, warm
     from .core.config import load_config
 
     period = load_config(config_path)['plant_simulator']['diagnostics_period']
+    raw_seconds = min(float(seconds), 5.0)
+    _progress(f'loop realtime: raw rclpy ping-pong with the realtime QoS (best effort, '
+              f'depth 1), {raw_seconds:g} s, for the round-trip times plain rclpy gets here')
+    raw = _raw_round_trip(raw_seconds, qos='realtime')
+    rtt = [raw.get(f'rtt_us_{q}', math.nan) for q in ('p50', 'p99', 'max')]
+    _progress(f'loop realtime: raw round trip {raw["round_trip_hz"]:.1f} Hz, RTT p50 '
+              f'{rtt[0]:.0f} us, p99 {rtt[1]:.0f} us, max {rtt[2]:.0f} us (period '
+              f'{1e6 / rate:.0f} us)')
     with _RosPhase('realtime') as phase:
         params = _write_params(phase.log_dir / 'params.yaml', config_path,
                                plant={'mode': 'realtime', 'servo_rate_hz': float(rate)},
@@ -1057,16 +1247,45 @@ def bench_realtime(rate, seconds, trials=False, config_path=DEFAULT_CONFIG, warm
                          and latest['plant']['_received'] > t_up + warmup, warmup + 30.0,
                          'plant diagnostics')
         first = latest['plant']
+        cpu0 = phase.procs.cpu_seconds()
         _progress(f'loop realtime: window starts at plant sample {first["sample"]:.0f}')
-        pending = [None]
-        n_trials = [0]
+        # With --trials: one trial after the other (the next starts when the record of
+        # the last has come back), so the calls themselves do not load the controller.
+        trial = {'future': None, 'running': None, 'retry': 0.0, 'started': 0, 'done': 0}
+        records = {}
+        if trials:
+            from std_msgs.msg import Float64MultiArray
+
+            from .nodes.common import record_qos
+            from .nodes.controller import record_from_message
+
+            def on_record(msg):
+                meta = record_from_message(msg).meta
+                records[meta.get('trial_id')] = meta
+
+            node.create_subscription(Float64MultiArray, 'trial/record', on_record, record_qos())
 
         def run_trials():
-            future = pending[0]
-            if future is None or future.done():
-                if future is not None:
-                    n_trials[0] += 1
-                pending[0] = start.call_async(Trigger.Request())
+            import yaml
+
+            future = trial['future']
+            if future is not None:
+                if not future.done():
+                    return
+                resp = future.result()
+                trial['future'] = None
+                if resp.success:
+                    trial['running'] = yaml.safe_load(resp.message)['trial_id']
+                    trial['started'] += 1
+                else:
+                    trial['retry'] = time.monotonic() + 0.1
+            if trial['running'] is not None:
+                if trial['running'] not in records:
+                    return
+                trial['running'] = None
+                trial['done'] += 1
+            if time.monotonic() >= trial['retry']:
+                trial['future'] = start.call_async(Trigger.Request())
 
         def window_done():
             if trials:
@@ -1076,18 +1295,25 @@ def bench_realtime(rate, seconds, trials=False, config_path=DEFAULT_CONFIG, warm
 
         phase.spin_until(window_done, seconds + 30.0, 'plant diagnostics')
         last = latest['plant']
+        cpu1 = phase.procs.cpu_seconds()
         ctrl = latest.get('controller', {})
     samples = int(last['sample'] - first['sample'])
     late = int(last['late_samples'] - first['late_samples'])
-    missed = int(last['deadline_misses'] - first['deadline_misses'])
+    overruns = int(last['deadline_misses'] - first['deadline_misses'])
+    # missed_samples counts a sample once when it is late and overran; a plant
+    # without it gives late + overruns (a sample may count twice).
+    if 'missed_samples' in last and 'missed_samples' in first:
+        missed = int(last['missed_samples'] - first['missed_samples'])
+    else:
+        missed = late + overruns
     out = {'benchmark': 'loop', 'mode': 'realtime', 'rate_hz': float(rate),
            'seconds': float(seconds), 'samples': samples,
            'window_seconds': last['_received'] - first['_received'],
-           'late_samples': late, 'deadline_misses': missed,
-           'deadline_miss_fraction': (late + missed) / max(samples, 1),
-           # A sample can be both late and missed (the plant counts each), and
-           # deadlines the plant skips when it resynchronises are in neither count.
+           'late_samples': late, 'deadline_misses': overruns, 'missed_samples': missed,
+           'deadline_miss_fraction': missed / max(samples, 1),
            'late_fraction': late / max(samples, 1),
+           'overrun_fraction': overruns / max(samples, 1),
+           # deadlines the plant skips when it resynchronises are in no count
            'skipped_deadlines': max(int(round((last['_received'] - first['_received'])
                                               * rate)) - samples, 0),
            'period_jitter_us_p50': last.get('jitter_us_p50'),
@@ -1097,10 +1323,17 @@ def bench_realtime(rate, seconds, trials=False, config_path=DEFAULT_CONFIG, warm
            'jitter_window_samples': int(min(last['sample'], 8192)),
            'plant_rate_hz': last.get('rate_hz'), 'controller_rate_hz': ctrl.get('rate_hz'),
            'controller_jitter_us_p99': ctrl.get('jitter_us_p99'),
-           'trials': n_trials[0] if trials else 0}
+           'trials_started': trial['started'], 'trials_done': trial['done'],
+           'trials_aborted': sum(bool(m.get('aborted')) for m in records.values()),
+           'trial_lost_samples': sum(int(m.get('lost', 0)) for m in records.values()),
+           'process_cpu_cores': _cpu_cores(cpu0, cpu1, last['_received'] - first['_received']),
+           'raw_round_trip_hz': raw['round_trip_hz'],
+           'raw_rtt_us_p50': raw.get('rtt_us_p50'), 'raw_rtt_us_p99': raw.get('rtt_us_p99'),
+           'raw_rtt_us_max': raw.get('rtt_us_max')}
     out.update(_machine())
-    _progress(f'loop realtime: {samples} samples, {late} late + {missed} missed = '
-              f'{out["deadline_miss_fraction"]:.5f} (target <= 0.005); period jitter p50 '
+    _progress(f'loop realtime: {samples} samples, {missed} missed ({late} late, {overruns} '
+              f'overruns): {out["deadline_miss_fraction"]:.5f} (target <= 0.005), '
+              f'{out["trials_done"]} trials; period jitter p50 '
               f'{out["period_jitter_us_p50"]} us, p99 {out["period_jitter_us_p99"]} us, max '
               f'{out["period_jitter_us_max"]} us; latency p99 {out["latency_us_p99"]} us')
     return out
@@ -1145,6 +1378,8 @@ def _parser():
     p.add_argument('--seconds', type=float, default=5.0)
     p.add_argument('--warmup', type=float, default=0.5)
     p.add_argument('--executor', choices=('single', 'multi', 'events'), default='single')
+    p.add_argument('--commands', action='store_true',
+                   help='drive: measure one burst per "run SECONDS" line on stdin')
     p.add_argument('--qos', choices=('lockstep', 'realtime'), default='lockstep')
     return parser
 
