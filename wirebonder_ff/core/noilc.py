@@ -8,16 +8,16 @@ The update
 is the finite-horizon linear-quadratic tracking problem of the state-space model
 of ``SP_hat`` with target ``b = e_j + SP_hat f_j`` and zero initial state. Its
 exact solution is a backward Riccati / costate sweep and a forward state sweep.
-The Riccati gains equal the stationary (DARE) gains to machine precision except
-within a transient of ``L`` samples before the end of the trial, so the bulk of
-both sweeps runs as LTI filters (``sosfilt``) and only the transient is
-time-varying. The transient can be long (``SP_hat`` has a zero at ``z = 1`` from
-the integrator of C, so the optimal closed loop has a mode near 1 when wf is
-small): its gains come from the closed-form solution of the Riccati difference
-equation around the stationary one, ``P_m = P_inf + Delta_m`` with
-``Delta_m = A_cl^mT (Delta_0^-1 + G_m)^-1 A_cl^m`` and ``G_m`` a partial
-Lyapunov sum (evaluated in the modal basis of ``A_cl``), and its two linear
-time-varying sweeps run as chunked scans vectorised over chunks. Time and
+Before the raised-weight end window the exact problem is time-invariant, so the
+bulk of both sweeps runs as LTI filters with the stationary (DARE) gains
+(``sosfilt``); the window runs with its exact time-varying gains (a chunked scan,
+vectorised over chunks). The exact finite-horizon gains before the window only
+approach the stationary ones slowly (``SP_hat`` has a zero at ``z = 1`` from the
+integrator of C, so the optimal loop has a mode near 1 when wf is small: ~5e5
+samples at the default weight), but they are never formed: with
+``P_k = P_inf + Delta_k`` and the closed-form solution of the Riccati
+difference equation, the exact costate at the hand-over differs from the
+stationary sweep's by ``-Delta_0 x*``, found from one n x n solve. Time and
 memory are O(N); no N x N matrix is ever formed (the dense lifted solution
 exists only as the oracle in the tests).
 
@@ -67,7 +67,7 @@ class NoilcSolver:
     The NOILC learning operator for one model ``SP_hat`` and weights.
 
     Precomputes the stationary Riccati solution, the two bulk filters and the
-    time-varying gains of the end transient; :meth:`update` then costs O(N) for
+    time-varying gains of the end window; :meth:`update` then costs O(N) for
     every trial length N.
 
     Parameters
@@ -86,13 +86,10 @@ class NoilcSolver:
         The factor rises geometrically from 1 to ``end_weight`` over the first
         ``ramp_samples`` samples of the window (a step invites large f in the
         last free samples, which a mismatched model then mispredicts).
-    tol : float
-        Relative accuracy at which a time-varying gain counts as stationary.
 
     """
 
-    def __init__(self, sp, wf_relative, we=1.0, end_samples=0, end_weight=1e6, ramp_samples=0,
-                 tol=1e-13):
+    def __init__(self, sp, wf_relative, we=1.0, end_samples=0, end_weight=1e6, ramp_samples=0):
         if not (np.isfinite(wf_relative) and wf_relative > 0.0):
             raise ValueError(f'wf_relative = {wf_relative!r} must be finite and > 0')
         if not (np.isfinite(we) and we > 0.0):
@@ -136,12 +133,11 @@ class NoilcSolver:
                                           b.T / self._r_inf, d / self._r_inf)
         # Forward bulk filter: input g_k, output f_k = -K x_k + g_k.
         self._forward = StateSpaceFilter(a_cl, b, -self._k_inf, np.ones((1, 1)))
-        self._riccati_tail(tol)
+        self._riccati_tail()
 
     @property
     def transient(self):
-        """Length L of the end transient with time-varying gains [samples]."""
-        self._extend_tail(np.inf)
+        """Length L of the end window solved with time-varying gains [samples]."""
         return len(self._tail_r)
 
     def window_weights(self):
@@ -168,69 +164,37 @@ class NoilcSolver:
         p = c.T @ c + a.T @ p @ (a - b @ k) - (c.T @ d) @ k
         return 0.5 * (p + p.T), k[0], r
 
-    def _riccati_tail(self, tol):
+    def _riccati_tail(self):
         """
-        Start the time-varying gains from the end of the trial (lazily extended).
+        Time-varying gains over the end window (entry ``i``: sample ``N - 1 - i``).
 
-        Entry ``i`` belongs to sample ``N - 1 - i`` and uses ``P_(N-i)``. The
-        raised-weight end window is iterated here; after it the closed form
-        around the stationary solution gives the gains in vectorised blocks
-        (:meth:`_extend_tail`), only as far as a trial needs them, until
-        ``|K_i - K_inf| <= tol |K_inf|`` for good.
+        Only the raised-weight window is time-varying in its weights; before it
+        the exact gains converge to the stationary ones only slowly (the mode of
+        ``A_cl`` near 1), but they need not be formed: :meth:`solve` runs the
+        stationary sweeps there and corrects the hand-over costate exactly
+        (:meth:`_handover_correction`).
         """
-        a, b, lam = self._a, self._b, self._lam
+        a, b, c, d, lam = self._a, self._b, self._c, self._d, self._lam
         p = np.zeros_like(a)
         gains, rs = [], []
         for w in self.window_weights()[::-1]:
             p, k, r = self._riccati_step(p, lam * w)
             gains.append(k)
             rs.append(r)
-        self._tol = tol
-        self._y0 = np.linalg.inv(p - self._p_inf)
-        modes, vinv = self._modes, self._modal_vinv
-        self._w_modal = vinv @ (b @ b.T / self._r_inf) @ vinv.T / (
-            1.0 - modes[:, None] * modes[None, :])
-        self._tail_done = False
-        self._closed_form_start = 0
-        self._set_tail(np.array(gains).reshape(-1, a.shape[0]), np.array(rs))
+        n = a.shape[0]
+        self._tail_k = np.array(gains).reshape(-1, n)        # (L, n)
+        self._tail_r = np.array(rs)                          # (L,)
+        self._tail_ccl = c[0][None, :] - d[0, 0] * self._tail_k
+        # Riccati solution at the window's start minus the stationary one.
+        self._delta0 = p - self._p_inf
+        vinv = self._modal_vinv
+        self._w_modal = vinv @ (b @ b.T / self._r_inf) @ vinv.T
+        self._prod = self._modes[:, None] * self._modes[None, :]
 
-    def _set_tail(self, gains, rs):
-        c, d = self._c, self._d
-        self._tail_k = gains                                 # (L, n)
-        self._tail_r = rs                                    # (L,)
-        self._tail_ccl = c[0][None, :] - d[0, 0] * gains
-
-    def _extend_tail(self, needed, max_length=50_000_000):
-        """Compute tail gains until ``needed`` entries exist or the gains are stationary."""
-        a, b, c, d = self._a, self._b, self._c, self._d
-        v, vinv, modes = self._modal_v, self._modal_vinv, self._modes
-        k_norm = np.linalg.norm(self._k_inf)
-        dd = float((d.T @ d)[0, 0]) + self._lam
-        log_modes = np.log(modes.astype(complex))
-        while not self._tail_done and len(self._tail_r) < needed:
-            start = self._closed_form_start
-            block = min(max(4096, start), 262144)
-            m = np.arange(start, start + block)
-            pw = np.exp(log_modes[None, :] * m[:, None])                       # (B, n)
-            a_m = (v[None] * pw[:, None, :]) @ vinv                              # A_cl^m
-            g_m = v[None] @ (self._w_modal[None]
-                             * (1.0 - pw[:, :, None] * pw[:, None, :])) @ v.T[None]
-            inner = np.linalg.inv(self._y0[None] + g_m)
-            delta = np.real(np.swapaxes(a_m, 1, 2) @ inner @ a_m)
-            p_m = self._p_inf[None] + 0.5 * (delta + np.transpose(delta, (0, 2, 1)))
-            pb = p_m @ b[:, 0]                                                  # (B, n)
-            r_m = dd + pb @ b[:, 0]
-            k_m = (pb @ a + (d.T @ c)[0][None]) / r_m[:, None]
-            off = np.linalg.norm(k_m - self._k_inf, axis=1) > self._tol * k_norm
-            if not off[-block // 4:].any():
-                keep = int(np.nonzero(off)[0][-1]) + 2 if off.any() else 1
-                k_m, r_m = k_m[:keep], r_m[:keep]
-                self._tail_done = True
-            self._set_tail(np.concatenate([self._tail_k, k_m]),
-                           np.concatenate([self._tail_r, r_m]))
-            self._closed_form_start = start + block
-            if start > max_length:
-                raise RuntimeError('the Riccati recursion did not reach its stationary gain')
+    def _gram(self, m):
+        """``T_m = sum_(j<m) A_cl^j (B B^T / R) A_cl^jT`` in closed form (modal basis)."""
+        inner = self._w_modal * (1.0 - self._prod ** m) / (1.0 - self._prod)
+        return np.real(self._modal_v @ inner @ self._modal_v.T)
 
     def _modal_powers(self, length):
         """``modes[i] ** m`` for m = 0 .. length-1, shape (n, length)."""
@@ -268,6 +232,15 @@ class NoilcSolver:
         """
         ``argmin_f ||target - SP_hat f||^2 + (wf/we) ||f||_W^2`` for one trial.
 
+        The end window runs with its exact time-varying gains; the bulk before
+        it with the stationary filters. The exact finite-horizon costate at the
+        hand-over differs from the stationary sweep's by ``-Delta_0 x*``, where
+        ``Delta_0 = P_window - P_inf`` and ``x*`` is the exact state at the
+        hand-over: ``x* = (I + T_kb Delta_0)^-1 x_0`` with ``x_0`` the state the
+        uncorrected sweeps give and ``T_kb`` the closed-loop Gramian sum over
+        the bulk (it follows from ``P_k = P_inf + Delta_k`` and the closed-form
+        Riccati difference solution). One n x n solve; nothing long in Python.
+
         Parameters
         ----------
         target : numpy.ndarray
@@ -282,33 +255,36 @@ class NoilcSolver:
         bt = np.asarray(target, dtype=float) / self._sigma
         n_samples = bt.shape[0]
         b_col = self._b[:, 0]
-        self._extend_tail(n_samples)
         n_tail = min(len(self._tail_r), n_samples)
         kb = n_samples - n_tail  # samples 0 .. kb-1 form the bulk
         g = np.empty(n_samples)
-        # Backward sweep over the transient (exact, time-varying gains).
-        g_tail_rev, s = self._backward_tail(bt[::-1][:n_tail])
-        g[kb:] = g_tail_rev[::-1]
-        free_len = min(kb, self.decay)
-        powers = self._modal_powers(free_len) if kb > 0 else None
-        if kb > 0:
-            # Backward bulk: zero-state response in reversed time plus the free
-            # response of the hand-over state s_kb (modal form of a_cl^T).
-            rev = self._backward.apply(bt[kb - 1::-1])
-            # a_cl^T = V^-T diag(modes) V^T
-            left = (b_col / self._r_inf) @ self._modal_vinv.T
-            right = self._modal_v.T @ s
-            rev[:free_len] += np.real((left * right) @ powers)
-            g[kb - 1::-1] = rev
         f = np.empty(n_samples)
+        # Backward sweep over the end window (exact, time-varying gains).
+        g_tail_rev, s_window = self._backward_tail(bt[::-1][:n_tail])
+        g[kb:] = g_tail_rev[::-1]
         x = np.zeros(self._a.shape[0])
         if kb > 0:
-            f[:kb] = self._forward.apply(g[:kb])
-            # Hand-over state x_kb = sum_m a_cl^m B g_(kb-1-m), modal, truncated
-            # where a_cl^m has decayed below eps.
+            free_len = min(kb, self.decay)
+            powers = self._modal_powers(free_len)
+            zero_state = self._backward.apply(bt[kb - 1::-1])
+            left = (b_col / self._r_inf) @ self._modal_vinv.T
             weights = self._modal_vinv @ b_col
-            sums = powers @ g[kb - 1::-1][:free_len]
-            x = np.real(self._modal_v @ (weights * sums))
+
+            def bulk(s):
+                # Backward bulk in reversed time from hand-over costate s (free
+                # response in the modal form of a_cl^T = V^-T diag V^T), and the
+                # forward hand-over state x_kb = sum_m a_cl^m B g_(kb-1-m).
+                rev = zero_state.copy()
+                rev[:free_len] += np.real((left * (self._modal_v.T @ s)) @ powers)
+                sums = powers @ rev[:free_len]
+                return rev, np.real(self._modal_v @ (weights * sums))
+
+            _, x0 = bulk(s_window)
+            d0 = self._delta0
+            x_star = np.linalg.solve(np.eye(x0.size) + self._gram(kb) @ d0, x0)
+            rev, x = bulk(s_window - d0 @ x_star)
+            g[kb - 1::-1] = rev
+            f[:kb] = self._forward.apply(g[:kb])
         f[kb:] = self._forward_tail(g[kb:], x)
         return f
 

@@ -169,10 +169,10 @@ def control_relevant_cost(sp, f_target, f):
     return np.sum(res * res, axis=-1)
 
 
-def _h_mu(x, mu, margin):
+def _h_mu(x, mu, margin, with_mu=True):
     """Evaluate h and its derivatives in the mu = 1/phi^2 parameterisation."""
     if mu <= 0.0:
-        return x.copy(), np.ones_like(x), x ** 3 / 3.0, 0
+        return x.copy(), np.ones_like(x), x ** 3 / 3.0 if with_mu else None, 0
     kappa = math.sqrt(mu)
     y = kappa * x
     bound = 1.0 - margin
@@ -181,6 +181,10 @@ def _h_mu(x, mu, margin):
     y = np.clip(y, -bound, bound)
     h = np.arctanh(y) / kappa
     dh_dx = 1.0 / (1.0 - y * y)
+    if not with_mu:  # the global search holds mu fixed
+        if clipped:
+            dh_dx[out] = 0.0
+        return h, dh_dx, None, clipped
     small = np.abs(y) < 0.1
     # dh/dmu = (y / (1 - y^2) - atanh(y)) / (2 kappa^3), by series where y is small.
     dh_dmu = np.empty_like(x)
@@ -311,12 +315,15 @@ class _Problem:
 
     def residual_and_jacobian(self, theta, mu, with_mu=True):
         x = feedforward_operator(theta, self.basis)
-        h, dh_dx, dh_dmu, clipped = _h_mu(x, mu, self.margin)
-        cols = [dh_dx * self.basis[0], dh_dx * self.basis[1]]
+        h, dh_dx, dh_dmu, clipped = _h_mu(x, mu, self.margin, with_mu)
+        stacked = np.empty((4 if with_mu else 3, x.size))
+        stacked[0] = h
+        np.multiply(dh_dx, self.basis[0], out=stacked[1])
+        np.multiply(dh_dx, self.basis[1], out=stacked[2])
         if with_mu:
-            cols.append(dh_dmu)
-        stacked = np.vstack([h[None, :]] + [c[None, :] for c in cols])
-        filtered = self.sp.apply(stacked) * self.scale
+            stacked[3] = dh_dmu
+        filtered = self.sp.apply(stacked)
+        filtered *= self.scale
         res = self.target - filtered[0]
         return res, -filtered[1:].T, clipped
 
