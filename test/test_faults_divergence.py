@@ -133,12 +133,6 @@ def test_a_divergence_that_hits_the_error_limit_is_rolled_back():
     assert out['noilc_rms'] == out['rms'], out
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'core/learning.FeedforwardLearner.run_ilc ends with the f of the last trial, not the '
-    'best: an error that grows by less than divergence_factor (2) over the best trial is '
-    'neither rolled back nor reported, so the learned (persisted, fitted) f can be up to '
-    '2 x worse than the best trial of the call (0.1 x, 10 trials: 131 um vs 79 um, no '
-    'event; 2.5 x, 12 trials: 0.71 mm vs 0.40 mm after one rollback)'))
 @pytest.mark.parametrize('mass_factor, trials', [(0.1, 10), (2.5, 12)])
 def test_run_ilc_ends_with_an_f_as_good_as_its_best_trial(mass_factor, trials):
     out = offline(mass_factor, trials=trials, error_limit=0.01)

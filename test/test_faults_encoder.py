@@ -276,11 +276,6 @@ def test_bad_encoder_samples_give_bounded_commands_and_are_reported(tmp_path, mo
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.xfail(strict=True, reason=(
-    'controller._on_encoder: a restarted plant (stamps from 0 again, far below the last '
-    'stamp seen) is taken sample by sample as out of order and never answered: every '
-    'trial after a plant restart is aborted by the stall watchdog until the controller '
-    'is restarted too (same with the real plant_simulator killed and restarted)'))
 def test_the_controller_serves_a_restarted_plant(tmp_path):
     data = config_dict(controller={'stall_timeout': 1.0})
     config = config_from_dict(data)
@@ -305,12 +300,6 @@ def test_the_controller_serves_a_restarted_plant(tmp_path):
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.xfail(strict=True, reason=(
-    'controller: a trial stalled before its first sample (no plant, or the plant died '
-    'between trials) is published as a 5 x 0 trial/record, which record_from_message '
-    'refuses ("trial record has 0 values for 5 x 0 samples"): ilc_learner drops it '
-    '(bad_records) and waits out trial_timeout instead of failing at once with the '
-    'stall; a subscriber that decodes without a try (NodeClient.collect_records) raises'))
 def test_a_trial_stalled_before_its_first_sample_is_a_valid_aborted_record(tmp_path):
     data = config_dict(controller={'stall_timeout': 0.5})
     params = write_config(tmp_path / 'params.yaml', data)

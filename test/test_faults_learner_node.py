@@ -88,11 +88,6 @@ def learner_node(ros, tmp_path, backend=None, **params):
     return node
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    'ilc_learner: the state is saved in the progress callback, which runs before '
-    'FeedforwardLearner.run_ilc stores the trial (feedforward, next_feedforward) and '
-    'noilc_rms is only written at the end of the call: a kill -9 during trial j + 1 '
-    'loses the update of trial j (during trial 2: everything this call learned)'))
 def test_a_kill_during_a_trial_keeps_the_previous_trials_update(tmp_path):
     snapshots = {}
     with ros_context() as ros:
@@ -132,12 +127,6 @@ def test_trials_with_lost_samples_are_run_but_not_learned_from(tmp_path):
     assert node.learner.feedforward.tolist() == list(signals[3])
 
 
-@pytest.mark.xfail(strict=True, raises=TypeError, reason=(
-    'ilc_learner._run_ilc: when no trial of the call was learned from (all above '
-    'ilc.max_bad_fraction) learner.feedforward is None and abs(None) raises TypeError, '
-    'which _guarded does not catch (only LearningError, ValueError): in the node it '
-    'ends the background executor thread, the call never answers and the learner '
-    'answers no service any more while its process keeps running'))
 def test_run_ilc_with_no_trial_learned_from_replies_with_the_events(tmp_path):
     with ros_context() as ros:
         backend = CoreBackend(lost_fraction=0.05)
@@ -152,11 +141,6 @@ def test_run_ilc_with_no_trial_learned_from_replies_with_the_events(tmp_path):
         assert ok, reply
 
 
-@pytest.mark.xfail(strict=True, raises=AttributeError, reason=(
-    'ilc_learner._load_state catches StateError, ValueError, KeyError, TypeError only; '
-    'FeedforwardLearner.restore raises AttributeError on a header with our format tag '
-    "whose 'ilc_bf' (or 'wiener', 'linear') is not a mapping: the learner does not "
-    'start (exit 1, a crash loop under a supervisor) instead of moving the file aside'))
 def test_a_state_file_with_our_tag_but_a_malformed_header_is_moved_aside(tmp_path):
     path = tmp_path / 'state' / 'learner_state.npz'
     save_state(path, {}, {'ilc_bf': [1, 2]})
@@ -167,11 +151,6 @@ def test_a_state_file_with_our_tag_but_a_malformed_header_is_moved_aside(tmp_pat
         assert list(path.parent.glob('learner_state.npz.corrupt-*'))
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=(
-    'ilc_learner._run_ilc: when run_ilc fails (here the divergence guard gives up after '
-    '3 rollbacks) the reply is only {error: ...}: neither the per-trial rms nor the '
-    'rollback events are in it, and the events are not logged either (the warning loop '
-    'runs only after a successful FeedforwardLearner.run_ilc)'))
 def test_a_failed_run_ilc_reports_its_trials_and_events(tmp_path):
     with ros_context() as ros:
         backend = CoreBackend(controller={'error_limit': 0.01})

@@ -158,10 +158,6 @@ def test_move_aside_keeps_the_file_under_a_corrupt_name(tmp_path):
     assert target.read_bytes() == content
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'persistence.move_aside names the file <name>.corrupt-<int(time.time())> and uses '
-    'os.replace: a second bad file moved aside within the same second overwrites the '
-    'first one, which is then lost ("nothing is deleted silently")'))
 def test_two_bad_files_moved_aside_in_one_second_are_both_kept(tmp_path):
     path = tmp_path / STATE
     path.write_bytes(b'first bad file')

@@ -79,6 +79,8 @@ PARAMETERS = {
         _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
         _p('heartbeat', 0.2, 'lockstep: republish the waiting sample after this long [s]',
            0.01, 60.0),
+        _p('command_timeout', 0.05, 'realtime: without a new command for this long the '
+           'current goes to zero [s]', 0.001, 10.0),
     ),
     'controller': (
         _p('servo_rate_hz', 2000.0, 'servo rate [Hz], equal to the plant', 10.0, 1e5),

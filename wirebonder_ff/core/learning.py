@@ -220,25 +220,52 @@ class FeedforwardLearner:
         """
         sp, solver = self.model(backend.sample_time, backend.gains, backend.settle_samples)
         f = self.next_feedforward if keep else None
+        prior = list(self.noilc_rms) if keep else []
         rms, self.events = [], []
         best = (math.inf, None)
         rollbacks = skipped = 0
+
+        def roll_back(j, why):
+            nonlocal rollbacks, solver, f
+            rollbacks += 1
+            self.feedforward = best[1]
+            self.next_feedforward = f = best[1]
+            if rollbacks > self.max_rollbacks:
+                raise LearningError(
+                    f'NOILC diverges ({why} after {rollbacks - 1} rollbacks); kept the best '
+                    f'f (rms {best[0]:.3g} m); check the nominal model or raise '
+                    'ilc.wf_relative')
+            wf = solver.wf_relative * 10.0
+            self.events.append(f'trial {j + 1}: {why}: rolled back to the best f, '
+                               f'wf_relative raised to {wf:.3g}')
+            solver = NoilcSolver(sp, wf, self.we, end_samples=solver.end_samples,
+                                 ramp_samples=solver.ramp_samples)
+
         for j in range(int(trials)):
             spec = FeedforwardSpec('none') if f is None else \
                 FeedforwardSpec('ilc', signal=tuple(f))
             rec = backend.run(spec)
+            if rec.meta.get('aborted') and best[1] is not None and \
+                    'error_limit' in rec.meta.get('abort_reason', 'error_limit'):
+                rms.append(rec.rms_error if rec.r.size else math.inf)
+                self.noilc_rms = prior + rms
+                if progress is not None:
+                    progress(j, rec)
+                roll_back(j, 'trial aborted at the error limit')
+                continue
             self._check_record(rec)
             if self.task_id is not None and self.task_id != rec.meta.get('task_id') \
                     and (keep or j > 0):
                 raise LearningError('the task changed during NOILC')
             rms.append(rec.rms_error)
-            if progress is not None:
-                progress(j, rec)
+            self.noilc_rms = prior + rms
             bad = (rec.meta.get('rejected', 0) + rec.meta.get('lost', 0)) / rec.r.size
             if bad > self.max_bad_fraction:
                 skipped += 1
                 self.events.append(f'trial {j + 1}: {100 * bad:.2g} % rejected or lost '
                                    'samples; not learned from')
+                if progress is not None:
+                    progress(j, rec)
                 if skipped >= 3:
                     raise LearningError(f'{skipped} consecutive trials with more than '
                                         f'{100 * self.max_bad_fraction:g} % bad samples')
@@ -250,26 +277,21 @@ class FeedforwardLearner:
             if rec.rms_error < best[0]:
                 best = (rec.rms_error, rec.f.copy())
             elif rec.rms_error > self.divergence_factor * best[0]:
-                rollbacks += 1
-                self.feedforward = best[1]
-                self.next_feedforward = f = best[1]
-                if rollbacks > self.max_rollbacks:
-                    self.noilc_rms = rms
-                    raise LearningError(
-                        f'NOILC diverges (rms {rec.rms_error:.3g} m > '
-                        f'{self.divergence_factor:g} x best {best[0]:.3g} m after '
-                        f'{rollbacks - 1} rollbacks); kept the best f; check the nominal '
-                        'model or raise ilc.wf_relative')
-                wf = solver.wf_relative * 10.0
-                self.events.append(f'trial {j + 1}: rms {rec.rms_error:.3g} m > '
-                                   f'{self.divergence_factor:g} x best {best[0]:.3g} m: rolled '
-                                   f'back to the best f, wf_relative raised to {wf:.3g}')
-                solver = NoilcSolver(sp, wf, self.we, end_samples=solver.end_samples,
-                                     ramp_samples=solver.ramp_samples)
+                if progress is not None:
+                    progress(j, rec)
+                roll_back(j, f'rms {rec.rms_error:.3g} m > {self.divergence_factor:g} x best '
+                             f'{best[0]:.3g} m')
                 continue
             f = solver.update(rec.e, rec.f).f
             self.next_feedforward = f
-        self.noilc_rms = (self.noilc_rms if keep else []) + rms
+            if progress is not None:  # after the update: a saved state includes it
+                progress(j, rec)
+        if best[1] is not None and rms and rms[-1] > 1.1 * best[0] and \
+                math.isfinite(self.divergence_factor):  # the guard is on
+            self.feedforward = best[1]  # what is fitted: the f of the best trial
+            self.events.append(f'kept the f of the best trial (rms {best[0]:.3g} m) as '
+                               'the NOILC result; the last trial had '
+                               f'{rms[-1]:.3g} m')
         return rms
 
     def _check_record(self, rec):

@@ -130,7 +130,12 @@ def move_aside(path):
 
     """
     path = Path(path)
-    target = path.with_name(f'{path.name}.corrupt-{int(time.time())}')
+    stamp = int(time.time())
+    target = path.with_name(f'{path.name}.corrupt-{stamp}')
+    n = 1
+    while target.exists():  # never overwrite an earlier bad file
+        target = path.with_name(f'{path.name}.corrupt-{stamp}-{n}')
+        n += 1
     os.replace(path, target)
     return target
 

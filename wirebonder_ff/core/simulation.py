@@ -288,7 +288,7 @@ class ServoController:
     def stall(self):
         """End the running trial now: its encoder samples stopped coming."""
         if self.active:
-            self._meta['abort_reason'] = 'stalled: no encoder samples'
+            self._meta['abort_reason'] = 'stalled: no encoder samples (is the plant running?)'
             self._abort(self.last_command)
             self._ramp = 0
             self.last_command = 0.0

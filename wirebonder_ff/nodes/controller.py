@@ -137,7 +137,7 @@ def record_from_message(msg):
         raise ValueError(f'trial metadata is not JSON: {err}') from None
     n = int(dims[1].size)
     data = np.asarray(msg.data, dtype=float)
-    if n < 1 or data.size != 5 * n or meta.get('samples', n) < n:
+    if (n < 1 and not meta.get('aborted')) or data.size != 5 * n or meta.get('samples', n) < n:
         raise ValueError(f'trial record has {data.size} values for 5 x {n} samples')
     signals = data.reshape(5, n)
     if not np.all(np.isfinite(signals)):
@@ -248,6 +248,12 @@ class ControllerNode(Node):
     # -- servo path -----------------------------------------------------------------
     def _on_encoder(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
+        if t_ns < self.last_stamp - 1 and not self.servo.active:
+            # Time went back while idle: the plant was restarted. Follow it.
+            self.get_logger().warning(
+                f'encoder time went back from {self.last_stamp * 1e-9:.6f} s to '
+                f'{t_ns * 1e-9:.6f} s while idle: plant restarted, following it')
+            self.last_stamp = self.last_answered = -1
         if t_ns <= self.last_stamp:
             if t_ns == self.last_answered:  # duplicate (heartbeat): answer again
                 self._publish_command(t_ns, self.servo.last_command)

@@ -182,7 +182,7 @@ class ControllerBackend:
                 if left <= 0.0:
                     raise ControllerUnavailable(
                         f'trial {trial_id} did not come back within the trial timeout; '
-                        'is the plant running?')
+                        'are the controller and the plant running?')
                 self._cond.wait(timeout=min(left, 0.5))
             record = self._records.pop(trial_id)[1]
         self.task_id = record.meta.get('task_id')
@@ -231,12 +231,15 @@ class IlcLearnerNode(Node):
         try:
             loaded = load_state(self.state_file)
             if loaded is not None:
-                self.learner.restore(*loaded)
+                try:
+                    self.learner.restore(*loaded)
+                except (AttributeError, KeyError, TypeError, ValueError) as err:
+                    raise StateError(f'{self.state_file}: inconsistent content: {err}') from None
                 self.get_logger().info(
                     f'learned state loaded from {self.state_file}: '
                     f'{len(self.learner.noilc_rms)} NOILC trials, '
                     f'fit {"yes" if self.learner.wiener else "no"}')
-        except (StateError, ValueError, KeyError, TypeError) as err:
+        except Exception as err:  # noqa: B902 - any unreadable state: set aside, start clean
             target = move_aside(self.state_file)
             self.learner.reset()
             self.last_error = f'state file refused and moved to {target}: {err}'
@@ -277,10 +280,18 @@ class IlcLearnerNode(Node):
                 fields['seconds'] = round(time.monotonic() - started, 3)
                 self.last_error = ''
                 return yaml_reply(response, True, **fields)
-            except (LearningError, ValueError) as err:
-                self.last_error = str(err)
-                self.get_logger().error(f'{service} failed: {err}')
-                return yaml_reply(response, False, error=str(err))
+            except Exception as err:  # noqa: B902 - a call must answer, whatever failed
+                known = isinstance(err, (LearningError, ValueError))
+                text = str(err) if known else f'{type(err).__name__}: {err}'
+                self.last_error = text
+                self.get_logger().error(f'{service} failed: {text}')
+                for event in self.learner.events:
+                    self.get_logger().warning(event)
+                extra = {}
+                if service == 'run_ilc':
+                    extra = {'rms_error': [float(f'{v:.9g}') for v in self.learner.noilc_rms],
+                             'events': list(self.learner.events)}
+                return yaml_reply(response, False, error=text, **extra)
             finally:
                 self.state = 'idle'
                 self._busy.release()
@@ -308,9 +319,10 @@ class IlcLearnerNode(Node):
             self._save_state()
         for event in self.learner.events:
             self.get_logger().warning(event)
+        peak = self.learner.feedforward
         return {'trials': trials, 'task_id': self.learner.task_id,
                 'rms_error': [float(f'{v:.9g}') for v in rms], 'events': self.learner.events,
-                'peak_feedforward': float(abs(self.learner.feedforward).max())}
+                'peak_feedforward': None if peak is None else float(abs(peak).max())}
 
     def _fit_wiener(self):
         if self.learner.feedforward is None:

@@ -61,6 +61,8 @@ class PlantSimulatorNode(Node):
         self.late_samples = 0
         self.overruns = 0
         self.missed = 0
+        self.command_timeouts = 0
+        self._timed_out = None
         self.nonfinite_commands = 0
         self.stats = LoopStatistics()
         self._latest = None  # (stamp_ns, u, arrival monotonic) of the newest command
@@ -160,6 +162,13 @@ class PlantSimulatorNode(Node):
             self._u_applied = latest[1]  # zero-order hold of the newest command
             if not late:
                 self.stats.latency(latest[2] - (deadline - period))
+            elif now - latest[2] > self.values['command_timeout']:
+                self._u_applied = 0.0  # the controller is gone: no current
+                if not self.command_timeouts or self._latest is not self._timed_out:
+                    self.get_logger().error('no command for more than command_timeout: '
+                                            'current set to zero')
+                self.command_timeouts += 1
+                self._timed_out = latest
         self.late_samples += late
         self.missed += late or overrun
         self.plant.advance(self._u_applied)
@@ -182,6 +191,7 @@ class PlantSimulatorNode(Node):
         values = dict(mode=self.mode, sample=self.plant.sample,
                       late_samples=self.late_samples, deadline_misses=self.overruns,
                       missed_samples=self.missed, miss_fraction=self.missed / samples,
+                      command_timeouts=self.command_timeouts,
                       stale_commands=self.stale_commands,
                       nonfinite_commands=self.nonfinite_commands, **s)
         publish_status(self, self.diag_pub, 'servo loop', level, message, values)
