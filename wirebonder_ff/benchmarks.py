@@ -51,7 +51,6 @@ the test suite.
 
 import argparse
 import contextlib
-import fcntl
 import json
 import math
 import os
@@ -69,6 +68,8 @@ import tracemalloc
 import numpy as np
 from scipy.signal import butter, sosfilt
 
+from .ros_domains import reserved_domain
+
 __all__ = ['smooth_signal', 'lifted_noilc', 'bench_noilc', 'fit_data', 'bench_fit',
            'bench_lockstep', 'bench_realtime', 'main']
 
@@ -80,8 +81,6 @@ LIFTED_MAX_SAMPLES = 4000
 NODES = ('plant_simulator', 'controller', 'ilc_learner')
 
 # Domain ids are reserved with the same lock files as test/ros_harness.py uses.
-_DOMAIN_MIN, _DOMAIN_MAX = 1, 101
-_LOCK_DIR = Path(tempfile.gettempdir()) / 'wirebonder_ff_ros_domains'
 
 
 def _progress(text):
@@ -685,29 +684,9 @@ class _Processes:
         self.procs = []
 
 
-@contextlib.contextmanager
 def _domain():
-    """Reserve a ROS domain id (flock, as the test harness does); release it on exit."""
-    _LOCK_DIR.mkdir(parents=True, exist_ok=True)
-    n_ids = _DOMAIN_MAX - _DOMAIN_MIN + 1
-    start = (os.getpid() * 31 + int(time.monotonic() * 1000)) % n_ids
-    avoid = os.environ.get('ROS_DOMAIN_ID', '')
-    for i in range(n_ids):
-        domain_id = _DOMAIN_MIN + (start + i) % n_ids
-        if str(domain_id) == avoid:
-            continue
-        fd = os.open(str(_LOCK_DIR / f'{domain_id}.lock'), os.O_RDWR | os.O_CREAT, 0o666)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            continue
-        try:
-            yield domain_id
-        finally:
-            os.close(fd)
-        return
-    raise RuntimeError(f'all ROS domain ids {_DOMAIN_MIN}..{_DOMAIN_MAX} are in use')
+    """Reserve a ROS domain id for a ``with`` block (see :mod:`wirebonder_ff.ros_domains`)."""
+    return reserved_domain()
 
 
 def _ros_env(domain_id):

@@ -12,7 +12,6 @@ configuration as ``--params-file``, or attaches to a running node set.
 
 import os
 from pathlib import Path
-import random
 import signal
 import subprocess
 import sys
@@ -31,6 +30,7 @@ import yaml
 from .nodes.common import record_qos
 from .nodes.controller import record_from_message
 from .nodes.ilc_learner import _parameter_msg, ControllerBackend
+from .ros_domains import allocate_domain_id
 
 __all__ = ['NodeSetDriver']
 
@@ -50,11 +50,13 @@ def ros_environment(environ=None):
     Return an environment that keeps DDS on loopback and on a domain of its own.
 
     ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is forced to LOCALHOST; a ``ROS_DOMAIN_ID``
-    already set is kept, else a random one in 1..101 is chosen.
+    already set is kept, else one is reserved for this process
+    (:mod:`wirebonder_ff.ros_domains`).
     """
     env = dict(os.environ if environ is None else environ)
     env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    env.setdefault('ROS_DOMAIN_ID', str(random.randint(1, 101)))
+    if 'ROS_DOMAIN_ID' not in env:
+        env['ROS_DOMAIN_ID'] = str(allocate_domain_id())
     prefix = sys.prefix
     paths = [p for p in env.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
     if prefix not in paths:
