@@ -368,7 +368,10 @@ def poll_loop(pollers, executor, spin_period=0.005, idle_sleep=2e-5):
     parameters, timers) once every ``spin_period`` without waiting, otherwise
     the loop sleeps ``idle_sleep``.
     """
+    import gc
+
     import rclpy
+    gc.freeze()  # start-up objects out of the collector's way: shorter pauses in the loop
     last_spin = time.monotonic()
     while rclpy.ok():
         worked = False
