@@ -73,6 +73,11 @@ def test_realtime_loop_rate_and_diagnostics(tmp_path):
     assert 0.0 <= float(last['miss_fraction']) <= 1.0
     assert float(last['jitter_us_p50']) <= float(last['jitter_us_p99']) <= \
         float(last['jitter_us_max'])
+    # Both servo processes report the scheduling they got: SCHED_FIFO at the default
+    # priority, or the normal scheduler with the kernel's refusal spelled out.
+    for values in (last, controller[-1]):
+        assert values['scheduling'] == 'SCHED_FIFO 50' or \
+            values['scheduling'].startswith('SCHED_OTHER (SCHED_FIFO 50 refused'), values
     # The controller reports its own loop; its trial came back whole.
     assert 'rate_hz' in controller[-1] and controller[-1]['mode'] == 'realtime'
     assert record.signals.shape[1] == record.meta['samples'] and not record.meta['aborted']

@@ -836,6 +836,9 @@ def _pingpong_main(args):
     rclpy.init()
     node = rclpy.create_node(f'pingpong_{args.role}')
     qos = servo_qos(args.qos)
+    if args.priority:
+        from .nodes.common import realtime_scheduling
+        realtime_scheduling(node, args.priority)
     state = {'k': 0, 'sent': 0.0, 'first': None, 'start': None, 'k0': 0, 'end': 0.0,
              'seconds': args.seconds}
     period_ns = 500_000
@@ -912,7 +915,46 @@ def _pingpong_main(args):
                        rtt_us_p99=float(np.percentile(us, 99)), rtt_us_max=float(us.max()))
         return out
 
+    def periodic(seconds):
+        # Like the plant: sleep to an absolute deadline, take the newest answer, send k.
+        from .nodes.common import take
+        period = 1.0 / args.rate
+        n = int(round(seconds / period))
+        late = overruns = missed = 0
+        while pub.get_subscription_count() == 0 or sub.get_publisher_count() == 0:
+            executor.spin_once(timeout_sec=0.05)
+        executor.remove_node(node)  # take() only from here on
+        due = time.monotonic() + args.warmup
+        first = int(args.warmup / period)
+        for k in range(first + n + 1):
+            now = time.monotonic()
+            if due > now:
+                time.sleep(due - now)
+                now = time.monotonic()
+            answer, got = None, take(sub)
+            while got is not None:
+                answer, got = got, take(sub)
+            if k > first:
+                over = now - due > 0.5 * period
+                behind = answer is None or stamp_to_ns(answer.header.stamp) != (k - 1) * period_ns
+                overruns += over
+                late += behind
+                missed += over or behind
+            ns_to_stamp(msg.header.stamp, k * period_ns)
+            msg.position = [0.0]
+            pub.publish(msg)
+            due += period
+        executor.add_node(node)
+        return {'samples': n, 'late_fraction': late / n, 'overrun_fraction': overruns / n,
+                'miss_fraction': missed / n,
+                'round_trips': n, 'seconds': n * period, 'round_trip_hz': args.rate}
+
     try:
+        if args.role == 'drive' and args.rate > 0:
+            period_ns = int(round(1e9 / args.rate))
+            result = periodic(args.seconds)
+            print(json.dumps(result), flush=True)
+            return 0
         if args.role == 'echo':
             while rclpy.ok():  # spin_once: the events executor's spin() ignores SIGINT
                 executor.spin_once(timeout_sec=0.1)
@@ -994,6 +1036,34 @@ def _raw_round_trip(seconds, executor='single', qos='lockstep'):
         raw.burst(0.5, record=False)
         raw.burst(seconds)
         return raw.last
+
+
+def _raw_periodic(rate, seconds, priority):
+    """
+    Measure the floor of the realtime loop: plain rclpy, periodic, same QoS and scheduling.
+
+    A ``drive`` process publishes sample k on absolute deadlines at ``rate`` (like
+    the plant: sleep, take the newest answer, publish), an ``echo`` process
+    answers from a plain executor callback. Returns the fraction of samples whose
+    answer was not back by the next deadline (``late_fraction``) and of wake-ups
+    more than half a period late (``overrun_fraction``).
+    """
+    base = [sys.executable, '-m', 'wirebonder_ff.benchmarks', '_pingpong', '--qos', 'realtime',
+            '--priority', str(priority)]
+    with _RosPhase('raw_periodic') as phase:
+        phase.procs.start(base + ['--role', 'echo'], 'echo')
+        drive = subprocess.Popen(
+            [str(c) for c in base + ['--role', 'drive', '--rate', rate, '--seconds', seconds,
+                                     '--warmup', 1.0]],
+            env=phase.env, cwd=str(REPO_ROOT), stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL, text=True, start_new_session=True)
+        drive.bench_name = 'drive'
+        phase.procs.procs.append(drive)
+        out, _ = drive.communicate(timeout=seconds + 120.0)
+        result = _last_json(out)
+        if 'late_fraction' not in result:
+            raise RuntimeError(f'the periodic raw ping-pong failed: {out!r}{phase._logs()}')
+        return result
 
 
 # -- loop: the node set --------------------------------------------------------------
@@ -1200,6 +1270,12 @@ def bench_realtime(rate, seconds, trials=False, config_path=DEFAULT_CONFIG, warm
     _progress(f'loop realtime: raw round trip {raw["round_trip_hz"]:.1f} Hz, RTT p50 '
               f'{rtt[0]:.0f} us, p99 {rtt[1]:.0f} us, max {rtt[2]:.0f} us (period '
               f'{1e6 / rate:.0f} us)')
+    priority = load_config(config_path)['plant_simulator']['realtime_priority']
+    floor = _raw_periodic(rate, raw_seconds, priority)
+    _progress(f'loop realtime: floor, plain rclpy periodic at {rate:g} Hz with the same QoS '
+              f'and scheduling (SCHED_FIFO {priority}, 0 = off), {raw_seconds:g} s: '
+              f'{floor["miss_fraction"]:.4f} missed ({floor["late_fraction"]:.4f} late, '
+              f'{floor["overrun_fraction"]:.4f} overruns)')
     with _RosPhase('realtime') as phase:
         params = _write_params(phase.log_dir / 'params.yaml', config_path,
                                plant={'mode': 'realtime', 'servo_rate_hz': float(rate)},
@@ -1308,7 +1384,11 @@ def bench_realtime(rate, seconds, trials=False, config_path=DEFAULT_CONFIG, warm
            'process_cpu_cores': _cpu_cores(cpu0, cpu1, last['_received'] - first['_received']),
            'raw_round_trip_hz': raw['round_trip_hz'],
            'raw_rtt_us_p50': raw.get('rtt_us_p50'), 'raw_rtt_us_p99': raw.get('rtt_us_p99'),
-           'raw_rtt_us_max': raw.get('rtt_us_max')}
+           'raw_rtt_us_max': raw.get('rtt_us_max'),
+           'scheduling': last.get('scheduling'),
+           'floor_late_fraction': floor['late_fraction'],
+           'floor_overrun_fraction': floor['overrun_fraction'],
+           'floor_miss_fraction': floor['miss_fraction']}
     out.update(_machine())
     _progress(f'loop realtime: {samples} samples, {missed} missed ({late} late, {overruns} '
               f'overruns): {out["deadline_miss_fraction"]:.5f} (target <= 0.005), '
@@ -1360,6 +1440,9 @@ def _parser():
     p.add_argument('--commands', action='store_true',
                    help='drive: measure one burst per "run SECONDS" line on stdin')
     p.add_argument('--qos', choices=('lockstep', 'realtime'), default='lockstep')
+    p.add_argument('--rate', type=float, default=0.0,
+                   help='drive: publish periodically at this rate [Hz] (0 = free running)')
+    p.add_argument('--priority', type=int, default=0, help='SCHED_FIFO priority (0 = off)')
     return parser
 
 

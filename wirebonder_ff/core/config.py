@@ -81,6 +81,8 @@ PARAMETERS = {
            0.01, 60.0),
         _p('command_timeout', 0.05, 'realtime: without a new command for this long the '
            'current goes to zero [s]', 0.001, 10.0),
+        _p('realtime_priority', 50, 'realtime: SCHED_FIFO priority of the process, 0 = the '
+           'normal scheduler (falls back to it, with a warning, where refused)', 0, 99),
     ),
     'controller': (
         _p('servo_rate_hz', 2000.0, 'servo rate [Hz], equal to the plant', 10.0, 1e5),
@@ -110,6 +112,8 @@ PARAMETERS = {
         _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
         _p('stall_timeout', 5.0, 'abort a trial when no encoder sample came for this long [s]',
            0.01, 3600.0),
+        _p('realtime_priority', 50, 'realtime: SCHED_FIFO priority of the process, 0 = the '
+           'normal scheduler (falls back to it, with a warning, where refused)', 0, 99),
     ),
     'ilc_learner': (
         _p('model.mass', 0.93, 'nominal moving mass [kg]', 1e-3, 1e3),

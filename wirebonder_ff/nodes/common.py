@@ -22,13 +22,14 @@ from ..core.config import PARAMETERS, check_value
 
 __all__ = ['declare_from_table', 'parameter_values', 'ParameterGuard', 'servo_qos',
            'record_qos', 'LoopStatistics', 'yaml_reply', 'stamp_to_ns', 'ns_to_stamp',
-           'run_node', 'run_nodes', 'check_overrides', 'publish_status']
+           'run_node', 'run_nodes', 'check_overrides', 'publish_status',
+           'realtime_scheduling', 'take', 'take_with_info', 'poll_loop']
 
 _ALWAYS_READ_ONLY = {
-    'plant_simulator': {'mode', 'servo_rate_hz', 'mass', 'motor_constant', 'damping',
-                        'i_max', 'noise_std', 'encoder_resolution', 'flex_frequency_hz',
-                        'flex_damping', 'seed'},
-    'controller': {'mode', 'servo_rate_hz'},
+    'plant_simulator': {'mode', 'servo_rate_hz', 'realtime_priority', 'mass',
+                        'motor_constant', 'damping', 'i_max', 'noise_std',
+                        'encoder_resolution', 'flex_frequency_hz', 'flex_damping', 'seed'},
+    'controller': {'mode', 'servo_rate_hz', 'realtime_priority'},
 }
 
 
@@ -342,6 +343,52 @@ def check_overrides(node, table, extra=()):
     return unknown
 
 
+def realtime_scheduling(node, priority):
+    """
+    Put every thread of this process (the servo loop and the middleware's) under SCHED_FIFO.
+
+    What a servo loop on a general-purpose kernel needs to keep its deadlines
+    when other processes want the cores (ros2_control's controller manager does
+    the same, priority 50). Threads started later inherit the policy; the
+    learner's thread gives it up (:func:`run_nodes`). Where the kernel refuses
+    (no CAP_SYS_NICE) the process stays on the normal scheduler and says so.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        For the log.
+    priority : int
+        SCHED_FIFO priority 1..99; 0 leaves the scheduler alone.
+
+    Returns
+    -------
+    str
+        The scheduling now in force, for diagnostics.
+
+    """
+    import os
+    if priority <= 0:
+        return 'SCHED_OTHER'
+    try:
+        for tid in os.listdir('/proc/self/task'):
+            os.sched_setscheduler(int(tid), os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as err:
+        node.get_logger().warning(f'realtime_priority {priority}: SCHED_FIFO refused ({err}); '
+                                  'running on the normal scheduler, deadlines may be missed')
+        return f'SCHED_OTHER (SCHED_FIFO {priority} refused: {err})'
+    return f'SCHED_FIFO {priority}'
+
+
+def _normal_scheduling():
+    """Put the calling thread back on the normal scheduler (a no-op where it is)."""
+    import os
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
+
+
 def take(subscription):
     """
     Take one waiting message from a subscription without the executor.
@@ -352,39 +399,84 @@ def take(subscription):
         The message, or None if none is waiting (costs about 2 us).
 
     """
-    with subscription.handle:
-        got = subscription.handle.take_message(subscription.msg_type, False)
+    got = take_with_info(subscription)
     return None if got is None else got[0]
 
 
-def poll_loop(pollers, executor, spin_period=0.005, idle_sleep=2e-5):
+def take_with_info(subscription):
     """
-    Serve realtime servo paths by polling, the executor only in between.
+    Take one waiting message and its message info without the executor.
+
+    Returns
+    -------
+    tuple or None
+        ``(message, info)``, info a dict with ``received_timestamp`` (ns on
+        the system clock), or None if no message is waiting.
+
+    """
+    with subscription.handle:
+        return subscription.handle.take_message(subscription.msg_type, False)
+
+
+def poll_loop(nodes, executor, spin_period=0.02, spin_margin=2e-4, spin_budget=5e-4):
+    """
+    Serve realtime servo paths from a wait set of their own, the executor in between.
 
     rclpy's executor costs about 0.2 ms per wake-up (it rebuilds its wait set),
-    a fifth of a 1 kHz period. Here each ``poll()`` takes its messages directly
-    (:func:`take`) and keeps its own deadlines; it returns True when it did work.
-    When nothing is due, the executor runs the other callbacks (services,
-    parameters, timers) once every ``spin_period`` without waiting, otherwise
-    the loop sleeps ``idle_sleep``.
+    a fifth of a 1 kHz period. Here each node's ``poll()`` takes its messages
+    directly (:func:`take`), keeps its own deadlines and returns True when it
+    did work. When nothing is due the thread blocks (no busy polling, which on
+    two cores starves the middleware's receive threads) in one wait on the
+    nodes' ``poll_subscriptions`` until a message arrives, or sleeps, until
+    ``spin_margin`` seconds before the earliest ``poll_deadline()`` (monotonic
+    seconds, or None; the last stretch is spun, as a sleep overshoots by about
+    0.1 ms here) or the next executor turn. The executor runs the other
+    callbacks (services, parameters, timers) without waiting about once every
+    ``spin_period`` seconds, and only with ``spin_budget`` seconds to spare
+    before the next deadline.
     """
     import gc
 
     import rclpy
+    from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+    subscriptions = [s for n in nodes for s in getattr(n, 'poll_subscriptions', ())]
+    deadlines = [n.poll_deadline for n in nodes if getattr(n, 'poll_deadline', None)]
+    context = nodes[0].context
+    wait_set = (_rclpy.WaitSet(len(subscriptions), 0, 0, 0, 0, 0, context.handle)
+                if subscriptions else None)
+    handles = [s.handle for s in subscriptions]
     gc.freeze()  # start-up objects out of the collector's way: shorter pauses in the loop
-    last_spin = time.monotonic()
+    next_spin = time.monotonic() + spin_period
     while rclpy.ok():
         worked = False
-        for poll in pollers:
-            worked = poll() or worked
+        for node in nodes:
+            worked = node.poll() or worked
         if worked:
             continue
         now = time.monotonic()
-        if now - last_spin >= spin_period:
+        due = math.inf
+        for deadline in deadlines:
+            t = deadline()
+            if t is not None and t < due:
+                due = t
+        if now >= next_spin and due - now > spin_budget:
             executor.spin_once(timeout_sec=0.0)
-            last_spin = now
-        else:
-            time.sleep(idle_sleep)
+            next_spin = time.monotonic() + spin_period
+            continue
+        wake = min(due - spin_margin, next_spin if next_spin > now else math.inf)
+        if wake <= now:
+            continue  # spin to the deadline
+        if wake == math.inf:
+            wake = now + spin_period
+        if not handles:  # deadlines only
+            time.sleep(wake - now)
+            continue
+        wait_set.clear_entities()
+        for handle in handles:
+            with handle:
+                wait_set.add_subscription(handle)
+        wait_set.wait(int((wake - now) * 1e9))
 
 
 def run_nodes(factories, args=None, background=()):
@@ -446,10 +538,15 @@ def run_nodes(factories, args=None, background=()):
             back = MultiThreadedExecutor(num_threads=4)
             for node in back_nodes:
                 back.add_node(node)
-            threading.Thread(target=back.spin, daemon=True, name='background').start()
-        pollers = [n.poll for n in nodes if getattr(n, 'poll', None) is not None]
-        if pollers:
-            poll_loop(pollers, executor)
+
+            def spin_background():
+                _normal_scheduling()  # learning must not compete with the servo loop
+                back.spin()
+
+            threading.Thread(target=spin_background, daemon=True, name='background').start()
+        servo = [n for n in nodes if getattr(n, 'poll', None) is not None]
+        if servo:
+            poll_loop(servo, executor)
         while rclpy.ok():  # a bounded wait, so the signal handler gets to run
             executor.spin_once(timeout_sec=0.1)
     except (KeyboardInterrupt, ExternalShutdownException):

@@ -31,8 +31,8 @@ from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import Trigger
 
 from .common import (check_overrides, declare_from_table, LoopStatistics, ParameterGuard,
-                     publish_status, record_qos, run_node, servo_qos, stamp_to_ns, take,
-                     yaml_reply)
+                     publish_status, realtime_scheduling, record_qos, run_node, servo_qos,
+                     stamp_to_ns, take, yaml_reply)
 from ..core.config import gains_from, task_from
 from ..core.feedback import DiscreteFeedback
 from ..core.reference import task_reference
@@ -186,6 +186,7 @@ class ControllerNode(Node):
                                                      qos, callback_group=group)
         if self.mode == 'realtime':
             self.poll = self._poll  # run_nodes serves it with poll_loop
+            self.poll_subscriptions = [self._encoder_sub]  # answer as soon as y_k arrives
         self.create_service(Trigger, '~/start_trial', self._start_trial,
                             callback_group=group)
         self.create_timer(0.25, self._watchdog, callback_group=group)
@@ -196,9 +197,11 @@ class ControllerNode(Node):
         self._command = JointState()
         self._command.name = ['x']
         self._monitor = [Float64(), Float64(), Float64()]
+        self.scheduling = (realtime_scheduling(self, self.values['realtime_priority'])
+                           if self.mode == 'realtime' else 'SCHED_OTHER (lockstep)')
         self.get_logger().info(f'controller ready: mode {self.mode}, '
                                f'{self.values["servo_rate_hz"]:g} Hz, '
-                               f'u_max {self.values["u_max"]:g} A')
+                               f'u_max {self.values["u_max"]:g} A, {self.scheduling}')
 
     def _build_servo(self):
         v = self.values
@@ -348,7 +351,8 @@ class ControllerNode(Node):
             level, message = DiagnosticStatus.WARN, 'rejected or out-of-order encoder samples'
         if self.trials_aborted:
             level, message = DiagnosticStatus.ERROR, 'a trial was aborted (error limit)'
-        values = dict(mode=self.mode, trials=self.trial_id, trial_active=self.servo.active,
+        values = dict(mode=self.mode, scheduling=self.scheduling,
+                      trials=self.trial_id, trial_active=self.servo.active,
                       aborted_trials=self.trials_aborted, rejected_samples=rejected,
                       out_of_order_samples=self.out_of_order,
                       clipped_feedforward_samples=self.clipped_total,

@@ -17,11 +17,13 @@ Modes (parameter ``mode``, fixed at start):
   Ts``, never a drifting timer) applies the newest command (zero-order hold) at
   every sample; a sample whose command (stamped for the previous sample) has not
   arrived by its deadline is counted late, and the newest command that did arrive
-  (an answer to an older sample) is held. The loop polls the command
-  subscription directly on the main thread (no executor wake-up per sample, no
-  second Python thread competing for the interpreter) and runs the executor for
-  services and timers in between. A sample counts as missed when it was
-  late or the loop woke more than half a period after its deadline.
+  (an answer to an older sample) is held. The loop sleeps until the deadline,
+  then takes the commands directly from the subscription on the main thread (no
+  executor wake-up per sample, no second Python thread competing for the
+  interpreter), and runs the executor for services and timers in between. A
+  sample counts as missed when it was late or the loop woke more than half a
+  period after its deadline. The process runs under SCHED_FIFO
+  (``realtime_priority``) where the kernel allows it.
 """
 
 import math
@@ -34,7 +36,8 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from .common import (check_overrides, declare_from_table, LoopStatistics, ns_to_stamp,
-                     ParameterGuard, publish_status, run_node, servo_qos, stamp_to_ns, take)
+                     ParameterGuard, publish_status, realtime_scheduling, run_node, servo_qos,
+                     stamp_to_ns, take_with_info)
 from ..core.config import Config, node_defaults
 from ..core.plant import HammersteinPlant
 
@@ -87,6 +90,11 @@ class PlantSimulatorNode(Node):
             self._next_deadline = None
             self._u_applied = 0.0
             self.poll = self._realtime_poll  # run_nodes serves it with poll_loop
+            self.poll_subscriptions = []  # commands are only needed at the deadline
+            self.poll_deadline = lambda: self._next_deadline
+            self._published_wall_ns = 0
+        self.scheduling = (realtime_scheduling(self, self.values['realtime_priority'])
+                           if self.mode == 'realtime' else 'SCHED_OTHER (lockstep)')
         self.get_logger().info(
             f'plant_simulator ready: mode {self.mode}, {params.servo_rate_hz:g} Hz, '
             f'm {params.mass:g} kg, Kf {params.motor_constant:g} N/A, '
@@ -99,6 +107,7 @@ class PlantSimulatorNode(Node):
         ns_to_stamp(msg.header.stamp, t_ns)
         msg.position = [self.plant.measurement]
         self.encoder_pub.publish(msg)
+        self._published_wall_ns = time.time_ns()
         if self.mode == 'lockstep' and self.values['publish_clock']:
             ns_to_stamp(self._clock_msg.clock, t_ns)
             self.clock_pub.publish(self._clock_msg)
@@ -113,8 +122,8 @@ class PlantSimulatorNode(Node):
     # -- lockstep -------------------------------------------------------------------
     def _on_command(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
-        if self.mode == 'realtime':
-            self._latest = (t_ns, self._command_value(msg), time.monotonic())
+        if self.mode == 'realtime':  # the executor took it between deadlines: hold it
+            self._latest = (t_ns, self._command_value(msg), time.monotonic(), time.time_ns())
             return
         expected = self.plant.sample * self.period_ns
         if t_ns != expected:
@@ -138,19 +147,19 @@ class PlantSimulatorNode(Node):
         Called in a tight loop by :func:`.common.poll_loop`; returns True when it
         did work. Deadlines are absolute (``next += Ts`` on the monotonic clock).
         """
-        worked = False
-        msg = take(self._command_sub)
-        while msg is not None:
-            self._on_command(msg)
-            worked = True
-            msg = take(self._command_sub)
         now = time.monotonic()
         if self._next_deadline is None:
             self._next_deadline = now + self.period
             self._publish_sample()
             return True
         if now < self._next_deadline:
-            return worked
+            return False
+        got = take_with_info(self._command_sub)
+        while got is not None:  # the newest command (best effort, depth 1: usually one)
+            msg, info = got
+            self._latest = (stamp_to_ns(msg.header.stamp), self._command_value(msg), now,
+                            info['received_timestamp'])
+            got = take_with_info(self._command_sub)
         period = self.period
         deadline = self._next_deadline
         self.stats.tick(now)
@@ -160,8 +169,8 @@ class PlantSimulatorNode(Node):
         late = latest is None or latest[0] != self.plant.sample * self.period_ns
         if latest is not None:
             self._u_applied = latest[1]  # zero-order hold of the newest command
-            if not late:
-                self.stats.latency(latest[2] - (deadline - period))
+            if not late:  # from publishing y_k to receiving u_k, on the system clock
+                self.stats.latency((latest[3] - self._published_wall_ns) * 1e-9)
             elif now - latest[2] > self.values['command_timeout']:
                 self._u_applied = 0.0  # the controller is gone: no current
                 if not self.command_timeouts or self._latest is not self._timed_out:
@@ -188,7 +197,7 @@ class PlantSimulatorNode(Node):
             level, message = DiagnosticStatus.WARN, 'more than 0.5 % late or missed samples'
         if self.plant.nonfinite_commands or self.nonfinite_commands:
             level, message = DiagnosticStatus.WARN, 'non-finite commands treated as zero'
-        values = dict(mode=self.mode, sample=self.plant.sample,
+        values = dict(mode=self.mode, scheduling=self.scheduling, sample=self.plant.sample,
                       late_samples=self.late_samples, deadline_misses=self.overruns,
                       missed_samples=self.missed, miss_fraction=self.missed / samples,
                       command_timeouts=self.command_timeouts,
