@@ -180,12 +180,34 @@ def test_non_finite_command_is_zero_and_counted(bad):
     assert plant.time == pytest.approx(5 * LINEAR.sample_time)
 
 
+@pytest.mark.parametrize('brake', [0.0, 150.0])
+def test_dynamic_brake_is_viscous_damping_in_closed_form(brake):
+    # Amplifier off: no current whatever u is, damping d + brake. A stage at v0 comes
+    # to rest after v0 m / (d + brake), its velocity decaying with exp(-(d + b) t / m).
+    params = replace(LINEAR, brake_damping=brake)
+    plant = HammersteinPlant(params)
+    plant.state = [1e-3, 0.2]
+    n = 400
+    for _ in range(n):
+        plant.advance(12.0, braked=True)
+    rate = (params.damping + brake) / params.mass
+    t = n * params.sample_time
+    assert_allclose(plant.state[1], 0.2 * math.exp(-rate * t), rtol=1e-9)
+    assert_allclose(plant.state[0], 1e-3 + 0.2 / rate * (1.0 - math.exp(-rate * t)),
+                    rtol=1e-9)
+    ref = HammersteinPlant(LINEAR)
+    ref.state = list(plant.state)
+    plant.advance(1.0)  # commands again: the unbraked model, with current
+    ref.advance(1.0)
+    assert plant.state == ref.state
+
+
 @pytest.mark.parametrize('field,value', [
     ('mass', -1.0), ('mass', 0.0), ('mass', math.nan), ('motor_constant', 0.0),
     ('i_max', -2.0), ('servo_rate_hz', 0.0), ('servo_rate_hz', -100.0),
     ('damping', -0.1), ('damping', math.inf), ('noise_std', -1e-9),
     ('encoder_resolution', math.nan), ('flex_frequency_hz', -1.0),
-    ('flex_damping', -0.05),
+    ('flex_damping', -0.05), ('brake_damping', -1.0), ('brake_damping', math.inf),
 ])
 def test_parameter_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=field):

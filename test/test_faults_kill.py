@@ -13,8 +13,8 @@ interpreter in place, so the pid is the node's).
   trial, run_ilc fails with the reason within a bounded time;
 - controller killed mid-run: run_ilc fails with a reason within ``trial_timeout`` plus
   a few seconds; reset while idle clears the state file (fit_wiener fails afterwards);
-- controller killed in realtime: the plant must not keep applying its last command
-  (xfail: it does, and the simulated stage runs away).
+- controller killed in realtime: after ``command_timeout`` the plant's amplifier is
+  off and its dynamic brake stops the stage within a millimetre or so (no run-away).
 """
 
 import contextlib
@@ -205,11 +205,6 @@ def test_reset_clears_state_and_controller_kill9_fails_run_ilc_in_bounded_time(t
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.xfail(strict=True, reason=(
-    'plant_simulator (realtime) applies the newest command for ever: when the controller '
-    'dies mid-trial the simulated stage keeps the last current (0.8 A) and runs away '
-    '(3 m within a second); an amplifier would drop a command older than a timeout, and '
-    'the plant counts late samples but has no command watchdog'))
 def test_realtime_plant_does_not_run_away_when_the_controller_dies(tmp_path):
     common = {'mode': 'realtime', 'servo_rate_hz': 1000.0}
     gains = design_pid(0.9, 15.0, 30.0)
@@ -230,5 +225,13 @@ def test_realtime_plant_does_not_run_away_when_the_controller_dies(tmp_path):
             count = len(positions)
             client.spin_for(1.0)
             assert procs[0].running()
+            logs = client.logs()
     assert len(positions) > count + 100
-    assert max(abs(y) for y in positions[count:]) < 0.05, positions[-1]
+    # Killed 40 ms into a 10 mm move (about 0.2 m/s): 50 ms of the last command, then
+    # the brake (time constant m / (d + brake) = 6 ms). Without the brake the stage
+    # coasts at its damping time constant of 0.3 s, some 6 cm.
+    tail = positions[count:]
+    assert max(abs(y) for y in tail) < 0.02, (max(abs(y) for y in tail), tail[::50], logs)
+    assert abs(tail[-1] - tail[-50]) < 1e-6, 'the stage has not come to rest'
+    print(f'controller killed at y = {tail[0] * 1e3:.2f} mm: max |y| afterwards '
+          f'{max(abs(y) for y in tail) * 1e3:.2f} mm, at rest at {tail[-1] * 1e3:.2f} mm')

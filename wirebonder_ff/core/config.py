@@ -71,6 +71,8 @@ PARAMETERS = {
         _p('encoder_resolution', 5e-9, 'encoder quantisation step [m], 0 = off', 0.0, 1e-3),
         _p('flex_frequency_hz', 0.0, 'flexible mode frequency [Hz], 0 = off', 0.0, 1e5),
         _p('flex_damping', 0.05, 'flexible mode relative damping [-]', 0.0, 10.0),
+        _p('brake_damping', 150.0, 'dynamic brake of the disabled amplifier (realtime, no '
+           'command for command_timeout) [N s/m]', 0.0, 1e6),
         _p('servo_rate_hz', 2000.0, 'servo (sample) rate [Hz]', 10.0, 1e5),
         _p('mode', 'lockstep', 'lockstep (deterministic) or realtime (wall clock)',
            choices=_MODES),
@@ -79,8 +81,8 @@ PARAMETERS = {
         _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
         _p('heartbeat', 0.2, 'lockstep: republish the waiting sample after this long [s]',
            0.01, 60.0),
-        _p('command_timeout', 0.05, 'realtime: without a new command for this long the '
-           'current goes to zero [s]', 0.001, 10.0),
+        _p('command_timeout', 0.005, 'realtime: without a new command for this long the '
+           'amplifier is off (no current, dynamic brake) [s]', 0.001, 10.0),
         _p('realtime_priority', 50, 'realtime: SCHED_FIFO priority of the process, 0 = the '
            'normal scheduler (falls back to it, with a warning, where refused)', 0, 99),
     ),
@@ -256,7 +258,7 @@ class Config:
             i_max=p['i_max'], servo_rate_hz=p['servo_rate_hz'], noise_std=p['noise_std'],
             encoder_resolution=p['encoder_resolution'],
             flex_frequency_hz=p['flex_frequency_hz'], flex_damping=p['flex_damping'],
-            seed=p['seed'])
+            seed=p['seed'], brake_damping=p['brake_damping'])
 
     @property
     def nominal_model(self):

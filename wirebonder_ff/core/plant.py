@@ -10,6 +10,7 @@ The input is held over each sample interval (zero-order hold, ZOH) and the
 encoder output is disturbed by white noise and quantised.
 """
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -49,6 +50,9 @@ class PlantParameters:
         Relative damping zeta of the flexible mode [-].
     seed : int
         Seed of the noise generator.
+    brake_damping : float
+        Extra viscous damping [N s/m] while the amplifier is disabled (no command
+        for too long): its dynamic brake, the motor phases shorted, about Kf^2 / R.
 
     """
 
@@ -62,6 +66,7 @@ class PlantParameters:
     flex_frequency_hz: float = 0.0
     flex_damping: float = 0.05
     seed: int = 1
+    brake_damping: float = 150.0
 
     def __post_init__(self):
         """Validate the parameters; raise ``ValueError`` naming the bad one."""
@@ -73,7 +78,7 @@ class PlantParameters:
         nonneg = {'damping': self.damping, 'noise_std': self.noise_std,
                   'encoder_resolution': self.encoder_resolution,
                   'flex_frequency_hz': self.flex_frequency_hz,
-                  'flex_damping': self.flex_damping}
+                  'flex_damping': self.flex_damping, 'brake_damping': self.brake_damping}
         for name, value in nonneg.items():
             if not (value >= 0.0) or not math.isfinite(value):
                 raise ValueError(f'{name} = {value!r} must be finite and >= 0')
@@ -214,6 +219,8 @@ class HammersteinPlant:
         ad, bd, cd, _ = discrete_model(params)
         self._ad = tuple(tuple(float(v) for v in row) for row in ad)
         self._bd = tuple(float(v) for v in bd[:, 0])
+        braked = dataclasses.replace(params, damping=params.damping + params.brake_damping)
+        self._ad_braked = tuple(tuple(float(v) for v in row) for row in discrete_model(braked)[0])
         self._cd = tuple(float(v) for v in cd[0, :])
         self._n = len(self._bd)
         self._i_max = float(params.i_max)
@@ -261,7 +268,7 @@ class HammersteinPlant:
             return u
         return self._i_max * math.tanh(u / self._i_max)
 
-    def advance(self, u):
+    def advance(self, u, braked=False):
         """
         Apply the command u_k over one sample and read the encoder at k + 1.
 
@@ -270,6 +277,9 @@ class HammersteinPlant:
         u : float
             Commanded current [A]. A non-finite command is treated as zero and
             counted in ``nonfinite_commands``.
+        braked : bool
+            The amplifier is disabled: no current, and the dynamic brake adds
+            ``brake_damping`` (``u`` is ignored).
 
         Returns
         -------
@@ -281,10 +291,10 @@ class HammersteinPlant:
         if not math.isfinite(u):
             self.nonfinite_commands += 1
             u = 0.0
-        w = self.force_current(u)
+        w = 0.0 if braked else self.force_current(u)
         x = self.state
         self.state = [sum(a * xj for a, xj in zip(row, x)) + b * w
-                      for row, b in zip(self._ad, self._bd)]
+                      for row, b in zip(self._ad_braked if braked else self._ad, self._bd)]
         self.sample += 1
         self.measurement = self._measure()
         return self.measurement

@@ -28,7 +28,8 @@ __all__ = ['declare_from_table', 'parameter_values', 'ParameterGuard', 'servo_qo
 _ALWAYS_READ_ONLY = {
     'plant_simulator': {'mode', 'servo_rate_hz', 'realtime_priority', 'mass',
                         'motor_constant', 'damping', 'i_max', 'noise_std',
-                        'encoder_resolution', 'flex_frequency_hz', 'flex_damping', 'seed'},
+                        'encoder_resolution', 'flex_frequency_hz', 'flex_damping', 'seed',
+                        'brake_damping'},
     'controller': {'mode', 'servo_rate_hz', 'realtime_priority'},
 }
 

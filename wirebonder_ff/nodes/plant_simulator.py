@@ -22,7 +22,9 @@ Modes (parameter ``mode``, fixed at start):
   executor wake-up per sample, no second Python thread competing for the
   interpreter), and runs the executor for services and timers in between. A
   sample counts as missed when it was late or the loop woke more than half a
-  period after its deadline. The process runs under SCHED_FIFO
+  period after its deadline. Without a new command for ``command_timeout`` the
+  amplifier is off: no current, and its dynamic brake (``brake_damping``) stops
+  the stage, until commands come again. The process runs under SCHED_FIFO
   (``realtime_priority``) where the kernel allows it.
 """
 
@@ -166,21 +168,23 @@ class PlantSimulatorNode(Node):
         overrun = now - deadline > 0.5 * period
         self.overruns += overrun
         latest = self._latest
+        braked = False
         late = latest is None or latest[0] != self.plant.sample * self.period_ns
         if latest is not None:
             self._u_applied = latest[1]  # zero-order hold of the newest command
             if not late:  # from publishing y_k to receiving u_k, on the system clock
                 self.stats.latency((latest[3] - self._published_wall_ns) * 1e-9)
             elif now - latest[2] > self.values['command_timeout']:
-                self._u_applied = 0.0  # the controller is gone: no current
+                braked = True  # the controller is gone: amplifier off, dynamic brake
+                self._u_applied = 0.0
                 if not self.command_timeouts or self._latest is not self._timed_out:
                     self.get_logger().error('no command for more than command_timeout: '
-                                            'current set to zero')
+                                            'current off, dynamic brake on')
                 self.command_timeouts += 1
                 self._timed_out = latest
         self.late_samples += late
         self.missed += late or overrun
-        self.plant.advance(self._u_applied)
+        self.plant.advance(self._u_applied, braked)
         self._publish_sample()
         self._next_deadline = deadline + period
         if now - self._next_deadline > 10 * period:  # far behind: resynchronise
