@@ -6,8 +6,9 @@ import numpy as np
 from numpy.testing import assert_allclose
 import pytest
 
-from wirebonder_ff.core.reference import (QUINTIC_PEAK_ACCELERATION, quintic_duration,
-                                          quintic_profile, task_reference, TaskSpec)
+from wirebonder_ff.core.reference import (homing_reference, QUINTIC_PEAK_ACCELERATION,
+                                          quintic_duration, quintic_profile, task_reference,
+                                          TaskSpec)
 
 
 def numeric_derivatives(distance, duration, points=20001):
@@ -124,3 +125,31 @@ def test_task_id_stable_and_distinct():
            TaskSpec(distances=(0.01, 0.02), accelerations=(20.0, 50.0), lead=0.0).task_id,
            TaskSpec(distances=(0.01, 0.02), accelerations=(20.0, 50.0), settle=0.2).task_id}
     assert len(ids) == 7
+
+
+@pytest.mark.parametrize('start,velocity,target', [
+    (3.5e-3, -0.09, 0.0), (-2e-2, 0.5, 0.0), (1e-3, 0.0, 1e-2), (0.0, 0.3, 0.0)])
+def test_homing_reference_starts_from_the_stage_state_and_ends_at_rest(start, velocity,
+                                                                       target):
+    ts, accel, settle = 5e-4, 5.0, 0.05
+    r = homing_reference(start, velocity, target, ts, accel, settle)
+    rest = int(math.ceil(settle / ts))
+    move = np.concatenate([[start], r[:-rest]])       # t = 0, Ts, ..., T
+    assert np.all(r[-rest:] == target)
+    # Starts where the stage is, at its velocity, without an acceleration step; ends
+    # at the target at rest (the quintic's derivatives, to O(Ts) on the sample grid).
+    assert move[1] - move[0] == pytest.approx(velocity * ts, abs=accel * ts ** 2)
+    assert abs(move[2] - 2 * move[1] + move[0]) / ts ** 2 <= 0.1 * accel
+    assert move[-1] == target
+    assert abs(move[-1] - move[-2]) / ts <= accel * ts
+    # The peak acceleration is respected, and the move is not much slower than needed.
+    peak = np.max(np.abs(np.diff(move, 2))) / ts ** 2
+    assert peak <= accel * (1 + 1e-9)
+    assert peak >= 0.5 * accel or len(move) <= 12
+
+
+def test_homing_reference_refuses_bad_input():
+    with pytest.raises(ValueError, match='velocity'):
+        homing_reference(0.0, math.nan, 0.0, 5e-4, 5.0, 0.0)
+    with pytest.raises(ValueError, match='peak_acceleration'):
+        homing_reference(0.0, 0.0, 1e-3, 5e-4, 0.0, 0.0)

@@ -5,13 +5,16 @@ The core's closed loop runs the same per-sample code as the controller node in l
 (:class:`~wirebonder_ff.core.simulation.ServoController`; the node-set trials equal the
 core's, see test_nodes_lockstep.py). A feedforward pulse of u_max for 30 ms throws the
 stage off its reference: the trial aborts, its command stays within u_max and ramps to
-zero. What follows is the bug recorded below: in lockstep nothing runs between trials,
-so the next trial starts wherever the stage coasted to.
+zero, and the controller then regulates where the stage is. In lockstep nothing runs
+between trials, so the next trial finds the stage millimetres off its start: it first
+brings it back (homing: an unrecorded, feedback-only move with a settle), then runs as
+a normal trial. The same through the nodes (separate processes, lockstep).
 """
 
-from node_client import config_dict
+from node_client import config_dict, node_set, write_config
 import numpy as np
 import pytest
+from ros_harness import ros_context
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.learning import SimulationBackend
 from wirebonder_ff.core.simulation import FeedforwardSpec
@@ -41,18 +44,71 @@ def test_an_aborted_trial_limits_and_ramps_its_command():
     assert not controller.active and controller.last_command == 0.0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'controller / core ServoController: after an aborted trial nothing brings the stage '
-    'back (lockstep answers no sample between trials); the next trial starts 3.5 mm off '
-    'its reference, aborts at its first sample with a command of u_max, and its abort '
-    'ramp (40 samples from u_max, open loop) throws the stage further: -20 mm, -32 mm, '
-    '... after each start_trial. Same through the nodes (lockstep): y0 3.5 mm, -20 mm, '
-    '-32 mm, -9.7 mm, every trial aborted after 1 sample with max|u| = 12 A'))
+def _normal_trial_error(config):
+    """Return max|e| of a second feedback-only trial from rest (no abort before it)."""
+    backend = SimulationBackend(config)
+    backend.run(FeedforwardSpec('none'))
+    return float(np.max(np.abs(backend.run(FeedforwardSpec('none')).e)))
+
+
 def test_after_an_abort_the_next_trials_do_not_throw_the_stage_away():
-    config, backend, _ = _aborted_backend()
-    distance = max(config.task.distances)
-    starts = []
-    for _ in range(3):
-        record = backend.run(FeedforwardSpec('none'))
-        starts.append(float(record.y[0]))
-    assert all(-distance <= y <= 2.0 * distance for y in starts), starts
+    config, backend, aborted = _aborted_backend()
+    threshold = config['controller']['homing.threshold']
+    # The abort left the stage millimetres off the start, still moving.
+    assert abs(backend.loop.plant.position) > 1e-3
+    normal = _normal_trial_error(config)
+    records = [backend.run(FeedforwardSpec('none')) for _ in range(3)]
+    first = records[0]
+    assert first.meta['homing_samples'] > 0 and abs(first.meta['homed_from']) > 1e-3
+    for rec in records:
+        assert not rec.meta['aborted'], rec.meta
+        assert abs(rec.y[0]) <= threshold, rec.y[0]   # back at the start when recorded
+        assert rec.signals.shape[1] == rec.meta['samples']
+        # A normal trial: the error of a feedback-only trial from rest, within 1 %.
+        assert np.max(np.abs(rec.e)) == pytest.approx(normal, rel=0.01)
+    assert all(r.meta['homing_samples'] == 0 for r in records[1:])  # only when needed
+
+
+def test_homing_that_cannot_follow_aborts_safely():
+    # A homing acceleration far beyond u_max's reach cannot be tracked: the homing
+    # move itself aborts at the error limit (an empty record, command ramped to zero).
+    data = config_dict(controller={'homing.acceleration': 5e3, 'homing.settle': 0.0})
+    config = config_from_dict(data)
+    backend = SimulationBackend(config)
+    n = backend.reference.size
+    u_max = config['controller']['u_max']
+    backend.run(FeedforwardSpec('ilc', signal=tuple(np.where(np.arange(n) < 200, u_max,
+                                                             0.0))))
+    rec = backend.run(FeedforwardSpec('none'))
+    assert rec.meta['aborted'] and 'homing' in rec.meta['abort_reason'], rec.meta
+    assert rec.signals.shape[1] == 0
+    assert backend.loop.controller.last_command == 0.0  # the abort ramp ended at zero
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_through_the_nodes_the_trial_after_an_abort_homes_first(tmp_path):
+    data = config_dict()
+    config = config_from_dict(data)
+    n = SimulationBackend(config).reference.size
+    u_max = config['controller']['u_max']
+    pulse = [u_max if k < 60 else 0.0 for k in range(n)]
+    params = write_config(tmp_path / 'params.yaml', data)
+    with ros_context() as ros:
+        with node_set(ros, params, ('plant_simulator', 'controller')) as (client, procs):
+            records = client.collect_records()
+            client.run_trial(records)
+            client.set_ok('controller', {'feedforward.signal': pulse,
+                                         'feedforward.mode': 'ilc'})
+            aborted = client.run_trial(records)
+            client.set_ok('controller', {'feedforward.mode': 'none'})
+            after = [client.run_trial(records) for _ in range(2)]
+            assert all(p.running() for p in procs), client.logs()
+    assert aborted.meta['aborted']
+    first = after[0]
+    assert first.meta['homing_samples'] > 0, first.meta
+    for rec in after:
+        assert not rec.meta['aborted'], rec.meta
+        assert abs(rec.y[0]) <= config['controller']['homing.threshold']
+    assert np.max(np.abs(after[-1].e)) == pytest.approx(_normal_trial_error(config), rel=0.01)

@@ -17,7 +17,7 @@ import yaml
 from .feedback import PidGains
 from .plant import PlantParameters
 from .reference import TaskSpec
-from .simulation import FEEDFORWARD_MODES, FeedforwardSpec
+from .simulation import FEEDFORWARD_MODES, FeedforwardSpec, HomingSpec
 
 __all__ = ['ParameterSpec', 'PARAMETERS', 'check_value', 'node_defaults', 'Config',
            'load_config', 'config_from_dict']
@@ -114,6 +114,12 @@ PARAMETERS = {
         _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
         _p('stall_timeout', 5.0, 'abort a trial when no encoder sample came for this long [s]',
            0.01, 3600.0),
+        _p('homing.threshold', 2e-4, 'a trial starting farther than this from the stage '
+           '(after an abort) first brings it back, unrecorded [m]', 0.0, 1.0),
+        _p('homing.acceleration', 5.0, 'peak acceleration of the homing move [m/s^2]',
+           1e-3, 1e4),
+        _p('homing.settle', 0.05, 'rest at the start after homing, before the trial [s]',
+           0.0, 10.0),
         _p('realtime_priority', 50, 'realtime: SCHED_FIFO priority of the process, 0 = the '
            'normal scheduler (falls back to it, with a warning, where refused)', 0, 99),
     ),
@@ -291,6 +297,13 @@ def gains_from(values):
     """Return PidGains from a controller parameter dict."""
     return PidGains(kp=values['feedback.kp'], ki=values['feedback.ki'],
                     kd=values['feedback.kd'], tau=values['feedback.tau'])
+
+
+def homing_from(values, sample_time):
+    """Return the HomingSpec from a controller parameter dict."""
+    return HomingSpec(sample_time=sample_time, threshold=values['homing.threshold'],
+                      acceleration=values['homing.acceleration'],
+                      settle=values['homing.settle'])
 
 
 def task_from(values, prefix='task.'):

@@ -23,6 +23,7 @@ from .noilc import NoilcSolver
 from .plant import HammersteinPlant
 from .reference import task_reference
 from .sensitivity import ProcessSensitivity
+from .config import homing_from
 from .simulation import ClosedLoop, FeedforwardSpec, ServoController
 from .feedback import DiscreteFeedback
 from .wiener import fit_linear, fit_wiener, WienerFit
@@ -51,7 +52,8 @@ class SimulationBackend:
         self.gains = config.gains
         c = config['controller']
         feedback = DiscreteFeedback.from_gains(self.gains, self.sample_time)
-        controller = ServoController(feedback, c['u_max'], c['error_limit'])
+        controller = ServoController(feedback, c['u_max'], c['error_limit'],
+                                     homing=homing_from(c, self.sample_time))
         self.loop = ClosedLoop(HammersteinPlant(config.plant), controller, self.sample_time)
         self.set_task(config.task)
 

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 __all__ = ['QUINTIC_PEAK_ACCELERATION', 'quintic_duration', 'quintic_profile',
-           'TaskSpec', 'task_reference']
+           'TaskSpec', 'task_reference', 'homing_reference']
 
 #: Peak acceleration of the unit quintic, ``max s''(tau)`` for ``D = T = 1``.
 QUINTIC_PEAK_ACCELERATION = 10.0 / math.sqrt(3.0)
@@ -165,3 +165,61 @@ def task_reference(task, sample_time, max_samples=10_000_000):
         start += duration + task.dwell
     r[-1] = 0.0
     return r
+
+
+def homing_reference(start, velocity, target, sample_time, peak_acceleration, settle):
+    """
+    Bring a stage from a moving start back to rest at a target: a quintic with v0.
+
+    ``p(t) = start + velocity t + c3 t^3 + c4 t^4 + c5 t^5`` reaches ``target`` at
+    rest (``p' = p'' = 0``) at ``t = T``; ``p''(0) = 0``, so following it from
+    where the stage is asks for no step in force. T is the shortest (to 5 %) whose
+    peak acceleration on the sample grid is at most ``peak_acceleration``.
+
+    Parameters
+    ----------
+    start : float
+        Position now [m].
+    velocity : float
+        Velocity now [m/s].
+    target : float
+        Position to come to rest at [m].
+    sample_time : float
+        Ts [s].
+    peak_acceleration : float
+        Largest acceleration of the move [m/s^2], > 0.
+    settle : float
+        Rest at the target after the move [s].
+
+    Returns
+    -------
+    numpy.ndarray
+        The reference at ``t = Ts, 2 Ts, ...`` [m]: the move, then ``target`` for
+        ``settle``; its last sample is ``target``.
+
+    """
+    for name, value in (('start', start), ('velocity', velocity), ('target', target)):
+        if not math.isfinite(value):
+            raise ValueError(f'homing: {name} = {value!r} must be finite')
+    if not (peak_acceleration > 0.0 and math.isfinite(peak_acceleration)):
+        raise ValueError(f'homing: peak_acceleration = {peak_acceleration!r} must be > 0')
+    distance = target - start
+    duration = max(quintic_duration(distance, peak_acceleration),
+                   2.0 * abs(velocity) / peak_acceleration, 10.0 * sample_time)
+    while True:
+        n = int(math.ceil(duration / sample_time))
+        duration = n * sample_time
+        tt = duration
+        m = np.array([[tt ** 3, tt ** 4, tt ** 5],
+                      [3 * tt ** 2, 4 * tt ** 3, 5 * tt ** 4],
+                      [6 * tt, 12 * tt ** 2, 20 * tt ** 3]])
+        c3, c4, c5 = np.linalg.solve(m, [distance - velocity * tt, -velocity, 0.0])
+        t = np.arange(1, n + 1) * sample_time
+        acceleration = 6 * c3 * t + 12 * c4 * t ** 2 + 20 * c5 * t ** 3
+        if np.max(np.abs(acceleration)) <= peak_acceleration:
+            break
+        duration *= 1.05
+    move = start + velocity * t + c3 * t ** 3 + c4 * t ** 4 + c5 * t ** 5
+    move[-1] = target
+    rest = np.full(int(math.ceil(settle / sample_time)), float(target))
+    return np.concatenate([move, rest])

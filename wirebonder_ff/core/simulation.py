@@ -15,10 +15,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .reference import homing_reference
 from .wiener import feedforward_basis, feedforward_operator, wiener_feedforward
 
 __all__ = ['FEEDFORWARD_MODES', 'FeedforwardSpec', 'compute_feedforward', 'TrialRecord',
-           'ServoController', 'run_trial', 'ClosedLoop']
+           'HomingSpec', 'ServoController', 'run_trial', 'ClosedLoop']
 
 FEEDFORWARD_MODES = ('none', 'linear', 'wiener', 'ilc')
 
@@ -132,6 +133,30 @@ class TrialRecord:
         return float(np.sqrt(np.mean(e * e)))
 
 
+@dataclass(frozen=True)
+class HomingSpec:
+    """
+    How the controller brings the stage back to a trial's start (after an abort).
+
+    Attributes
+    ----------
+    sample_time : float
+        Ts [s].
+    threshold : float
+        Home when the stage is farther than this from ``r[0]`` [m].
+    acceleration : float
+        Peak acceleration of the homing move [m/s^2].
+    settle : float
+        Rest at the start before the trial is recorded [s].
+
+    """
+
+    sample_time: float
+    threshold: float = 2e-4
+    acceleration: float = 5.0
+    settle: float = 0.05
+
+
 class ServoController:
     """
     Feedback plus feedforward, one sample at a time.
@@ -151,11 +176,17 @@ class ServoController:
     error_limit : float
         Tracking error beyond which a trial is aborted [m].
     ramp_samples : int
-        Length of the ramp that brings the command to zero after an abort.
+        Length of the ramp that brings the command to zero after an abort; then
+        the controller regulates where the stage is (bumpless, integrator reset).
+    homing : HomingSpec, optional
+        Homing before a trial whose start is farther than ``homing.threshold``
+        from where the stage is (after an abort): an unrecorded feedback-only
+        move back to ``r[0]`` (:func:`~wirebonder_ff.core.reference.homing_reference`),
+        then the trial. None: no homing.
 
     """
 
-    def __init__(self, feedback, u_max, error_limit=math.inf, ramp_samples=40):
+    def __init__(self, feedback, u_max, error_limit=math.inf, ramp_samples=40, homing=None):
         if not (math.isfinite(u_max) and u_max > 0.0):
             raise ValueError(f'u_max = {u_max!r} must be finite and > 0')
         if not (error_limit > 0.0):
@@ -176,11 +207,20 @@ class ServoController:
         self._meta = {}
         self._ramp = 0
         self._ramp_from = 0.0
+        self.homing = homing
+        self.previous_measurement = 0.0
+        self._home = []
+        self._home_k = 0
 
     @property
     def active(self):
-        """Tell whether a trial (or its abort ramp) is running."""
-        return self._k < self._n or self._ramp > 0
+        """Tell whether a trial (its homing or its abort ramp) is running."""
+        return self._home_k < len(self._home) or self._k < self._n or self._ramp > 0
+
+    @property
+    def homing_active(self):
+        """Tell whether the stage is being brought back to the trial's start."""
+        return self._home_k < len(self._home)
 
     @property
     def sample_in_trial(self):
@@ -216,7 +256,16 @@ class ServoController:
         self._record[3] = f
         self._meta = dict(meta or {})
         self._meta.update(samples=int(r.size), rejected=0, lost=0, aborted=False,
-                          saturated=0)
+                          saturated=0, homing_samples=0)
+        self._home, self._home_k = [], 0
+        h = self.homing
+        if h is not None and abs(self.last_measurement - r[0]) > h.threshold:
+            velocity = (self.last_measurement - self.previous_measurement) / h.sample_time
+            home = homing_reference(self.last_measurement, velocity, float(r[0]),
+                                    h.sample_time, h.acceleration, h.settle)
+            self._home = home.tolist()
+            self._meta.update(homing_samples=len(self._home),
+                              homed_from=float(self.last_measurement))
 
     def _limit(self, u):
         if u > self.u_max:
@@ -244,6 +293,9 @@ class ServoController:
         y = float(y)
         if not math.isfinite(y):
             self.rejected_total += 1
+            if self._home_k < len(self._home):  # homing: hold, record nothing
+                self._home_k += 1
+                return self.last_command
             if self._k < self._n:
                 rec = self._record
                 k = self._k
@@ -253,11 +305,27 @@ class ServoController:
                 self._meta['rejected'] += 1
                 self._k += 1
             return self.last_command
-        self.last_measurement = y
+        self.previous_measurement, self.last_measurement = self.last_measurement, y
         if self._ramp > 0:
             self._ramp -= 1
             u = self._ramp_from * self._ramp / self.ramp_samples
             self.last_command = u
+            if self._ramp == 0:  # catch the stage where it is: regulate there
+                self.hold_position = y
+                self.feedback.reset()
+            return u
+        if self._home_k < len(self._home):
+            r_k = self._home[self._home_k]
+            self._home_k += 1
+            e = r_k - y
+            u, _ = self._limit(self.feedback.update(e))
+            self.hold_position = r_k
+            self.last_command = u
+            if abs(e) > self.error_limit:
+                self._meta['abort_reason'] = ('homing: tracking error beyond error_limit on '
+                                              'the way back to the start')
+                self._home_k = len(self._home)
+                self._abort(u)
             return u
         if self._k >= self._n:
             u, _ = self._limit(self.feedback.update(self.hold_position - y))
@@ -282,16 +350,18 @@ class ServoController:
 
     def count_lost(self, n):
         """Count encoder samples of the running trial that never arrived."""
-        if self._k < self._n:
+        if self._k < self._n and not self.homing_active:
             self._meta['lost'] += int(n)
 
     def stall(self):
         """End the running trial now: its encoder samples stopped coming."""
         if self.active:
             self._meta['abort_reason'] = 'stalled: no encoder samples (is the plant running?)'
+            self._home_k = len(self._home)
             self._abort(self.last_command)
             self._ramp = 0
             self.last_command = 0.0
+            self.hold_position = self.last_measurement
 
     def _abort(self, u):
         self._meta.setdefault('abort_reason', 'tracking error beyond error_limit')

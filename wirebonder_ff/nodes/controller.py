@@ -33,7 +33,7 @@ from std_srvs.srv import Trigger
 from .common import (check_overrides, declare_from_table, LoopStatistics, ParameterGuard,
                      publish_status, realtime_scheduling, record_qos, run_node, servo_qos,
                      stamp_to_ns, take, yaml_reply)
-from ..core.config import gains_from, task_from
+from ..core.config import gains_from, homing_from, task_from
 from ..core.feedback import DiscreteFeedback
 from ..core.reference import task_reference
 from ..core.simulation import compute_feedforward, FeedforwardSpec, ServoController
@@ -206,19 +206,22 @@ class ControllerNode(Node):
     def _build_servo(self):
         v = self.values
         feedback = DiscreteFeedback.from_gains(gains_from(v), self.sample_time)
-        servo = ServoController(feedback, v['u_max'], v['error_limit'])
+        servo = ServoController(feedback, v['u_max'], v['error_limit'],
+                                homing=homing_from(v, self.sample_time))
         old = getattr(self, 'servo', None)
         if old is not None:  # keep the loop state across a reconfiguration
             servo.hold_position = old.hold_position
             servo.last_command = old.last_command
             servo.last_measurement = old.last_measurement
+            servo.previous_measurement = old.previous_measurement
             servo.rejected_total = old.rejected_total
             if len(old.feedback.state) == len(feedback.state):
                 feedback.state = old.feedback.state
         return servo
 
     def _on_applied(self, changed):
-        if any(n.startswith('feedback.') or n in ('u_max', 'error_limit') for n in changed):
+        if any(n.startswith(('feedback.', 'homing.')) or n in ('u_max', 'error_limit')
+               for n in changed):
             self._config_dirty = True  # rebuilt at the next trial boundary
 
     # -- trials ---------------------------------------------------------------------
@@ -279,7 +282,8 @@ class ControllerNode(Node):
         self._publish_command(t_ns, u)
         self.stats.tick(time.monotonic())
         if in_trial:
-            if self.values['monitoring.publish'] and k < len(servo._r):
+            if self.values['monitoring.publish'] and k < len(servo._r) and \
+                    not servo.homing_active:
                 self._monitor_sample(k)
             if not servo.active:
                 self._finish_trial()
