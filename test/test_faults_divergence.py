@@ -14,7 +14,8 @@ and a model far too light converges in the low band, then lets the error creep b
   (wf_relative up to 1e-3) run_ilc stops with a LearningError ("NOILC diverges ..."),
   keeping the best f.
 - 3 x never exceeds the default factor of 2 (0.51 -> 1.0 mm), 2.5 x does once.
-- With the default 2 mm error limit, 4 x aborts its trial 3 (see the xfail below).
+- With the default 2 mm error limit, 4 x aborts its trial 3: an abort counts as
+  divergence (rolled back, and after three rollbacks run_ilc stops).
 
 Through the nodes (lockstep, three processes) the 0.1 x case gives the same trials,
 events and learned f as the core.
@@ -120,16 +121,24 @@ def test_a_heavy_model_diverges_until_run_ilc_stops_keeping_the_best_f():
     print(out['rms'], out['error'])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    'core/learning.FeedforwardLearner.run_ilc: a trial aborted at the error limit (the '
-    'divergence took the error from 0.81 mm to > 2 mm in one step) raises LearningError '
-    'in _check_record before the divergence guard: no rollback; learner.feedforward '
-    'stays the f of trial 2 (1.6 x the best), next_feedforward the f that aborted '
-    '(both persisted by the node), and noilc_rms drops the trials of the call'))
 def test_a_divergence_that_hits_the_error_limit_is_rolled_back():
+    # 4 x with the default 2 mm limit: the update after the best trial aborts at the
+    # error limit. That counts as divergence: roll back to the best f (the next trial,
+    # after homing, repeats the best), raise wf_relative; after three such rollbacks
+    # run_ilc stops, keeping the best f, and the history of the call.
     out = offline(4.0, trials=10)
-    assert out['error'] is not None and 'trial 3 was aborted' in out['error'], out
+    assert out['error'] is not None and 'NOILC diverges' in out['error'], out
+    assert 'aborted at the error limit after 3 rollbacks' in out['error'], out['error']
+    assert 'kept the best f' in out['error']
+    assert [e.split(':')[0] for e in out['events']] == ['trial 3', 'trial 5', 'trial 7']
+    assert all('rolled back to the best f' in e for e in out['events']), out['events']
+    raised = [e.split('raised to ')[1] for e in out['events']]
+    assert raised == ['1e-05', '0.0001', '0.001'], out['events']
+    best = min(out['rms'])
+    for j in (3, 5, 7):  # the trial after each rollback runs the best f again
+        assert out['rms'][j] == pytest.approx(best, rel=1e-3), out['rms']
     np.testing.assert_array_equal(out['learned'], out['best_f'])
+    assert out['rerun'] <= 1.01 * best
     assert out['noilc_rms'] == out['rms'], out
 
 
