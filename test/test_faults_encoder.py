@@ -13,9 +13,9 @@ reading: the command is clipped to ``u_max`` and the trial aborts safely. Every 
 must be finite and within ``u_max``; ``/diagnostics`` reports the counts with level WARN
 (or ERROR once a trial was aborted).
 
-Two strict xfails record bugs: a restarted plant (stamps from 0 again) is never served,
-and a trial that stalls before its first sample is published as a record that does not
-decode.
+Two former bugs have their tests here: a restarted plant (stamps from 0 again) is
+served, and a trial that stalls before its first sample is published as an aborted,
+empty record that decodes.
 """
 
 import math

@@ -7,10 +7,10 @@ closed loop, optionally marking samples as lost, and able to look at the state f
 way a ``kill -9`` at that moment would leave it). Its services are called as usual,
 through a client, while the test spins both nodes. This shows, deterministically and
 in about a second each, what through the three processes depends on timing: which trials
-with lost samples are learned from (the ``events`` of the reply), and, as strict xfails,
-what a kill in the middle of a NOILC trial leaves on disk, a run_ilc in which no trial
-can be learned from, a failed run_ilc's reply, and a state file that carries our format
-tag but a malformed header.
+with lost samples are learned from (the ``events`` of the reply), what a kill in the
+middle of a NOILC trial leaves on disk, a run_ilc in which no trial can be learned
+from, a failed run_ilc's reply, and a state file that carries our format tag but a
+malformed header.
 """
 
 from node_client import NodeClient, SHORT_TASK

@@ -137,25 +137,23 @@ def test_invalid_parameters_are_refused_and_nothing_changes(tmp_path):
 
 
 # A value outside a descriptor range, or of the wrong type, fails inside rclpy's
-# declare_parameter with an InvalidParameter*Exception; run_node and bringup catch
-# ValueError only, so those print a traceback (known bug) instead of 'cannot start'.
-_KNOWN_TRACEBACK = ('bug: rclpy InvalidParameter*Exception escapes run_node / bringup '
-                    'as a traceback')
+# Range and type refusals come from rclpy's declare_parameter as InvalidParameter*
+# exceptions (ParameterException), the others from our table as ValueError: both must
+# end in 'cannot start' with the reason, never a traceback.
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize('executable, node, name, value, traceback_bug', [
-    ('controller', 'controller', 'u_max', -5.0, True),          # outside the range
-    ('controller', 'controller', 'u_max', 5, True),             # an int for a double
-    ('controller', 'controller', 'feedforward.mode', 'bogus', False),  # not a choice
-    ('controller', 'controller', 'task.distances', [0.01, -0.02], False),
-    ('controller', 'controller', 'feedforward.theta', [1.0, 2.0, 3.0], False),
-    ('plant_simulator', 'plant_simulator', 'i_max', 0.0, True),
-    ('ilc_learner', 'ilc_learner', 'ilc.wf_relative', 0.0, True),
-    ('bringup', 'controller', 'u_max', -5.0, True),
+@pytest.mark.parametrize('executable, node, name, value', [
+    ('controller', 'controller', 'u_max', -5.0),          # outside the range
+    ('controller', 'controller', 'u_max', 5),             # an int for a double
+    ('controller', 'controller', 'feedforward.mode', 'bogus'),  # not a choice
+    ('controller', 'controller', 'task.distances', [0.01, -0.02]),
+    ('controller', 'controller', 'feedforward.theta', [1.0, 2.0, 3.0]),
+    ('plant_simulator', 'plant_simulator', 'i_max', 0.0),
+    ('ilc_learner', 'ilc_learner', 'ilc.wf_relative', 0.0),
+    ('bringup', 'controller', 'u_max', -5.0),
 ])
-def test_invalid_params_file_value_stops_the_node(tmp_path, executable, node, name, value,
-                                                  traceback_bug):
+def test_invalid_params_file_value_stops_the_node(tmp_path, executable, node, name, value):
     key = {'controller': 'controller', 'plant_simulator': 'plant',
            'ilc_learner': 'learner'}[node]
     params = write_config(tmp_path / 'params.yaml', config_dict(**{key: {name: value}}))
@@ -170,7 +168,5 @@ def test_invalid_params_file_value_stops_the_node(tmp_path, executable, node, na
     assert name in out, out
     shown = str(value[-1] if isinstance(value, list) else value)
     assert shown in out, out
-    if traceback_bug and 'Traceback' in out:
-        pytest.xfail(_KNOWN_TRACEBACK)
     assert 'Traceback' not in out, out
     assert 'cannot start' in out, out
