@@ -85,8 +85,9 @@ def ros_env(domain_id, base=None, **extra):
         ``base`` plus ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, ``ROS_DOMAIN_ID``,
         ``AMENT_PREFIX_PATH`` starting with the install prefix of this package and
         ``sys.prefix`` (where the ROS wheels register their packages),
-        ``PYTHONUNBUFFERED=1`` and uncoloured console logging. ``ROS_LOCALHOST_ONLY``
-        (deprecated) and ``ROS_STATIC_PEERS`` are removed.
+        ``PYTHONUNBUFFERED=1``, uncoloured console logging and ``ROS_LOG_DIR`` in a
+        temporary directory of the session. ``ROS_LOCALHOST_ONLY`` (deprecated) and
+        ``ROS_STATIC_PEERS`` are removed.
 
     """
     env = dict(os.environ if base is None else base)
@@ -98,8 +99,24 @@ def ros_env(domain_id, base=None, **extra):
         env.get('AMENT_PREFIX_PATH'), INSTALL_PREFIX, sys.prefix)
     env['PYTHONUNBUFFERED'] = '1'
     env['RCUTILS_COLORIZED_OUTPUT'] = '0'
+    env['ROS_LOG_DIR'] = str(_log_dir())  # not ~/.ros/log: gone with the test session
     env.update({k: str(v) for k, v in extra.items()})
     return env
+
+
+_LOG_DIR = []
+
+
+def _log_dir():
+    """Return this test session's directory for ROS log files (removed at exit)."""
+    if not _LOG_DIR:
+        import atexit
+        import shutil
+        import tempfile
+        path = tempfile.mkdtemp(prefix='wbff_test_ros_log_')
+        atexit.register(shutil.rmtree, path, True)
+        _LOG_DIR.append(path)
+    return _LOG_DIR[0]
 
 
 def install_executable(name):
@@ -419,7 +436,7 @@ def ros_context(domain_id=None):
         domain_id = allocate_domain_id()
     env = ros_env(domain_id)
     keys = ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID', 'AMENT_PREFIX_PATH',
-            'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS')
+            'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS', 'ROS_LOG_DIR')
     saved = {k: os.environ.get(k) for k in keys}
     context = None
     session = None

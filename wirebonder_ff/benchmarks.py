@@ -715,7 +715,7 @@ class _RosPhase:
     """
 
     _KEYS = ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID', 'AMENT_PREFIX_PATH',
-             'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS')
+             'ROS_LOCALHOST_ONLY', 'ROS_STATIC_PEERS', 'ROS_LOG_DIR')
 
     def __init__(self, name):
         self.name = name
@@ -727,6 +727,7 @@ class _RosPhase:
             self.env = _ros_env(self.domain_id)
             self.log_dir = Path(tempfile.mkdtemp(prefix=f'wbff_bench_{self.name}_'))
             self._stack.callback(shutil.rmtree, self.log_dir, True)
+            self.env['ROS_LOG_DIR'] = str(self.log_dir / 'ros_log')
             saved = {k: os.environ.get(k) for k in self._KEYS}
             self._stack.callback(_restore_environ, saved)
             for k in self._KEYS:

@@ -122,6 +122,7 @@ class NodeSetDriver:
         log_dir = Path(log_dir or tempfile.mkdtemp(prefix='wirebonder_ff_nodes_'))
         log_dir.mkdir(parents=True, exist_ok=True)
         env = ros_environment()
+        env.setdefault('ROS_LOG_DIR', str(log_dir / 'ros_log'))  # rcl's log files, kept here
         for name in NODES:
             log = open(log_dir / f'{name}.log', 'w', encoding='utf-8')
             self._logs.append(log)
