@@ -22,6 +22,9 @@ plant_simulator:
     seed: 1
     publish_clock: true
     diagnostics_period: 1.0      # s
+    realtime_priority: 50        # realtime: SCHED_FIFO priority (0 = normal scheduler)
+    command_timeout: 0.005       # s, realtime: no command this long -> amplifier off
+    brake_damping: 150.0         # N s/m, dynamic brake while the amplifier is off
 
 controller:
   ros__parameters:
@@ -43,6 +46,10 @@ controller:
     feedforward.phi: 10.0        # A
     monitoring.publish: true     # per-sample reference / tracking_error / feedforward
     diagnostics_period: 1.0      # s
+    realtime_priority: 50        # realtime: SCHED_FIFO priority (0 = normal scheduler)
+    homing.threshold: 2.0e-4     # m, a trial starting farther from the stage homes first
+    homing.acceleration: 5.0     # m/s^2, peak acceleration of the homing move
+    homing.settle: 0.05          # s, rest after homing before the trial is recorded
 
 ilc_learner:
   ros__parameters:
