@@ -69,6 +69,31 @@ def test_after_an_abort_the_next_trials_do_not_throw_the_stage_away():
     assert all(r.meta['homing_samples'] == 0 for r in records[1:])  # only when needed
 
 
+def test_late_commands_are_counted_only_for_recorded_samples():
+    # The realtime controller counts a sample late when its command went out more than
+    # a period after the plant published it, for the samples it records (``recording``
+    # before the step, as the node checks it); homing samples are not recorded.
+    config, backend, _ = _aborted_backend()
+    ctrl = backend.loop.controller
+    plant = backend.loop.plant
+    r = backend.reference
+    ctrl.begin_trial(r, np.zeros_like(r))
+    homing = 0
+    while ctrl.homing_active:
+        assert not ctrl.recording and ctrl.active
+        plant.advance(ctrl.step(plant.measurement))
+        homing += 1
+    assert homing > 0
+    for k in range(5):
+        assert ctrl.recording
+        plant.advance(ctrl.step(plant.measurement))
+        ctrl.count_late()
+    while ctrl.active:
+        plant.advance(ctrl.step(plant.measurement))
+    rec = ctrl.take_record()
+    assert rec.meta['late'] == 5 and not rec.meta['aborted']
+
+
 def test_homing_that_cannot_follow_aborts_safely():
     # A homing acceleration far beyond u_max's reach cannot be tracked: the homing
     # move itself aborts at the error limit (an empty record, command ramped to zero).

@@ -295,8 +295,8 @@ def test_the_controller_serves_a_restarted_plant(tmp_path):
                 plant.close()
     assert not refused, refused
     first, second = records
-    assert not first.meta['aborted'], first.meta
-    assert not second.meta['aborted'], second.meta
+    assert not first.meta['aborted'], (first.meta.get('abort_reason'), first.meta)
+    assert not second.meta['aborted'], (second.meta.get('abort_reason'), second.meta)
 
 
 @pytest.mark.timeout(60)

@@ -33,22 +33,25 @@ class CoreBackend:
     Parameters
     ----------
     lost_fraction : float or sequence of float
-        Fraction of a trial's samples reported lost (``meta['lost']``): the same for
-        every trial, or one value per trial.
+        Fraction of a trial's samples reported lost (``meta['lost']``, or the
+        ``field`` given): the same for every trial, or one value per trial.
     on_trial : callable, optional
         ``on_trial(index)`` before each trial (0-based), e.g. to inspect the state file.
     controller : dict, optional
         Controller parameters of the core's closed loop besides the short task.
+    field : str
+        ``lost`` or ``late`` (commands the realtime controller sent too late).
 
     """
 
-    def __init__(self, lost_fraction=0.0, on_trial=None, controller=None):
+    def __init__(self, lost_fraction=0.0, on_trial=None, controller=None, field='lost'):
         self.core = SimulationBackend(config_from_dict(
             {'controller': {'ros__parameters': dict(SHORT_TASK, **(controller or {}))}}))
         self.sample_time = self.core.sample_time
         self.gains = self.core.gains
         self.settle_samples = self.core.settle_samples
         self.lost_fraction = lost_fraction
+        self.field = field
         self.on_trial = on_trial
         self.trials = 0
         self.specs = []
@@ -72,7 +75,7 @@ class CoreBackend:
         self.trials += 1
         self.specs.append(spec)
         record = self.core.run(spec)
-        record.meta['lost'] = int(lost * record.r.size)
+        record.meta[self.field] = int(lost * record.r.size)
         self.task_id = record.meta['task_id']
         return record
 
@@ -108,9 +111,10 @@ def test_a_kill_during_a_trial_keeps_the_previous_trials_update(tmp_path):
     assert len(header['noilc_rms']) == 1, header['noilc_rms']
 
 
-def test_trials_with_lost_samples_are_run_but_not_learned_from(tmp_path):
+@pytest.mark.parametrize('field', ['lost', 'late'])
+def test_trials_with_lost_samples_are_run_but_not_learned_from(tmp_path, field):
     with ros_context() as ros:
-        backend = CoreBackend(lost_fraction=(0.0, 0.05, 0.05, 0.0))
+        backend = CoreBackend(lost_fraction=(0.0, 0.05, 0.05, 0.0), field=field)
         node = learner_node(ros, tmp_path, backend, ilc__trials=4)
         client = NodeClient(ros)
         ok, reply = client.trigger('ilc_learner/run_ilc', timeout=60.0)
@@ -118,7 +122,7 @@ def test_trials_with_lost_samples_are_run_but_not_learned_from(tmp_path):
     assert len(reply['rms_error']) == 4
     events = reply['events']
     assert len(events) == 2 and all('not learned from' in e for e in events), events
-    assert events[0].startswith('trial 2: 4.7 % rejected or lost') and \
+    assert events[0].startswith('trial 2: 4.7 % rejected, lost or late') and \
         events[1].startswith('trial 3: '), events
     # The f of trial 2 is run again in trial 3 and in trial 4, then learned from.
     signals = [spec.signal for spec in backend.specs]

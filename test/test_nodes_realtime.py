@@ -81,6 +81,7 @@ def test_realtime_loop_rate_and_diagnostics(tmp_path):
     # The controller reports its own loop; its trial came back whole.
     assert 'rate_hz' in controller[-1] and controller[-1]['mode'] == 'realtime'
     assert record.signals.shape[1] == record.meta['samples'] and not record.meta['aborted']
+    assert 0 <= record.meta['late'] <= record.meta['samples'], record.meta
     print(f'plant: average {average:.1f} Hz, windows {rates},',
           {k: last[k] for k in PLANT_KEYS + ('sample',)},
           f'controller rate_hz {controller[-1]["rate_hz"]}, trial late samples',

@@ -131,7 +131,7 @@ PARAMETERS = {
         _p('ilc.wf_relative', 1e-6, 'robustness weight relative to we max|SP_hat|^2',
            1e-12, 1e6),
         _p('ilc.we', 1.0, 'error weight', 1e-12, 1e12),
-        _p('ilc.max_bad_fraction', 0.01, 'trials with more rejected or lost samples are not '
+        _p('ilc.max_bad_fraction', 0.01, 'trials with more rejected, lost or late samples are not '
            'learned from [-]', 0.0, 1.0),
         _p('ilc.divergence_factor', 2.0, 'rms growth over the best trial that triggers a '
            'rollback [-]', 1.0, 1e6),

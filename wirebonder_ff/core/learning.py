@@ -85,7 +85,7 @@ class FeedforwardLearner:
     ilc_bf_w_relative : float
         ILC-BF robustness weight.
     max_bad_fraction : float
-        Trials with more rejected or lost samples than this are not learned from.
+        Trials with more rejected, lost or late samples than this are not learned from.
     divergence_factor : float
         Rms growth over the best trial that counts as divergence.
     max_rollbacks : int
@@ -196,7 +196,7 @@ class FeedforwardLearner:
         """
         NOILC trials on the backend's current task, with a divergence guard.
 
-        A trial whose fraction of rejected or lost samples exceeds
+        A trial whose fraction of rejected, lost or late samples exceeds
         ``max_bad_fraction`` is not learned from (its f is run again). When the
         rms error grows beyond ``divergence_factor`` times the best so far, f is
         rolled back to the best one and wf_relative raised tenfold for the rest
@@ -261,10 +261,11 @@ class FeedforwardLearner:
                 raise LearningError('the task changed during NOILC')
             rms.append(rec.rms_error)
             self.noilc_rms = prior + rms
-            bad = (rec.meta.get('rejected', 0) + rec.meta.get('lost', 0)) / rec.r.size
+            bad = (rec.meta.get('rejected', 0) + rec.meta.get('lost', 0)
+                   + rec.meta.get('late', 0)) / rec.r.size
             if bad > self.max_bad_fraction:
                 skipped += 1
-                self.events.append(f'trial {j + 1}: {100 * bad:.2g} % rejected or lost '
+                self.events.append(f'trial {j + 1}: {100 * bad:.2g} % rejected, lost or late '
                                    'samples; not learned from')
                 if progress is not None:
                     progress(j, rec)

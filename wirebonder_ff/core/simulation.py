@@ -255,7 +255,7 @@ class ServoController:
         self._record[0] = r
         self._record[3] = f
         self._meta = dict(meta or {})
-        self._meta.update(samples=int(r.size), rejected=0, lost=0, aborted=False,
+        self._meta.update(samples=int(r.size), rejected=0, lost=0, late=0, aborted=False,
                           saturated=0, homing_samples=0)
         self._home, self._home_k = [], 0
         h = self.homing
@@ -347,6 +347,16 @@ class ServoController:
         if abs(e) > self.error_limit:
             self._abort(u)
         return u
+
+    @property
+    def recording(self):
+        """Tell whether the next sample goes into the trial record."""
+        return self._k < self._n and not self.homing_active
+
+    def count_late(self):
+        """Count a recorded sample (``recording`` before its step) answered too late."""
+        if self._record is not None:
+            self._meta['late'] += 1
 
     def count_lost(self, n):
         """Count encoder samples of the running trial that never arrived."""

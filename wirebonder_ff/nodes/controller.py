@@ -168,6 +168,7 @@ class ControllerNode(Node):
         self.last_stamp = -1
         self.last_answered = -1
         self.pending = None  # newest unanswered encoder sample (lockstep, idle)
+        self._check_applied = None  # (stamp_ns, u) of the last recorded sample
         self.out_of_order = 0
         self.clipped_total = 0
         self.stats = LoopStatistics()
@@ -253,7 +254,19 @@ class ControllerNode(Node):
 
     # -- servo path -----------------------------------------------------------------
     def _on_encoder(self, msg):
+        """
+        Answer one encoder sample.
+
+        The plant reports in ``effort[0]`` the command it applied over the last
+        interval; a recorded sample whose command the plant did not apply (it came
+        too late, realtime) is counted late (``meta['late']``).
+        """
         t_ns = stamp_to_ns(msg.header.stamp)
+        check = self._check_applied
+        if check is not None and t_ns == check[0] + self.period_ns:
+            self._check_applied = None
+            if len(msg.effort) and msg.effort[0] != check[1]:
+                self.servo.count_late()
         if t_ns < self.last_stamp - 1 and not self.servo.active:
             # Time went back while idle: the plant was restarted. Follow it.
             self.get_logger().warning(
@@ -277,9 +290,12 @@ class ControllerNode(Node):
             return
         y = msg.position[0] if len(msg.position) else math.nan
         in_trial = servo.active
+        recording = servo.recording
         k = servo.sample_in_trial
         u = servo.step(y)
         self._publish_command(t_ns, u)
+        if recording:
+            self._check_applied = (t_ns, u)  # did the plant apply it? (next sample)
         self.stats.tick(time.monotonic())
         if in_trial:
             if self.values['monitoring.publish'] and k < len(servo._r) and \

@@ -2,7 +2,8 @@
 plant_simulator: the simulated x-stage, publishing its encoder at the servo rate.
 
 Wraps :class:`wirebonder_ff.core.plant.HammersteinPlant`. Topics (relative names):
-``encoder`` (sensor_msgs/JointState, position[0] = y_k [m], header.stamp = t_k)
+``encoder`` (sensor_msgs/JointState, position[0] = y_k [m], header.stamp = t_k,
+effort[0] = the command applied from t_k-1 to t_k [A], as a drive reports its current)
 out, ``current_command`` (sensor_msgs/JointState, effort[0] = u_k [A], stamp = the
 t_k it answers) in, ``clock`` (rosgraph_msgs/Clock, simulated time, lockstep with
 ``publish_clock``) and ``diagnostics`` out.
@@ -71,6 +72,7 @@ class PlantSimulatorNode(Node):
         self.nonfinite_commands = 0
         self.stats = LoopStatistics()
         self._latest = None  # (stamp_ns, u, arrival monotonic) of the newest command
+        self._applied = 0.0  # command applied over the last sample interval [A]
         # Publishers / subscriptions.
         servo = MutuallyExclusiveCallbackGroup()
         qos = servo_qos(self.mode)
@@ -108,6 +110,7 @@ class PlantSimulatorNode(Node):
         msg = self._encoder
         ns_to_stamp(msg.header.stamp, t_ns)
         msg.position = [self.plant.measurement]
+        msg.effort = [self._applied]  # the current applied over the last interval
         self.encoder_pub.publish(msg)
         self._published_wall_ns = time.time_ns()
         if self.mode == 'lockstep' and self.values['publish_clock']:
@@ -131,7 +134,8 @@ class PlantSimulatorNode(Node):
         if t_ns != expected:
             self.stale_commands += 1  # a duplicate or an answer to an old sample
             return
-        self.plant.advance(self._command_value(msg))
+        self._applied = self._command_value(msg)
+        self.plant.advance(self._applied)
         self.stats.tick(time.monotonic())
         self._last_publish = time.monotonic()
         self._publish_sample()
@@ -184,6 +188,7 @@ class PlantSimulatorNode(Node):
                 self._timed_out = latest
         self.late_samples += late
         self.missed += late or overrun
+        self._applied = self._u_applied
         self.plant.advance(self._u_applied, braked)
         self._publish_sample()
         self._next_deadline = deadline + period
