@@ -162,7 +162,8 @@ class ServoController:
     Feedback plus feedforward, one sample at a time.
 
     Between trials the controller regulates at the last reference value with no
-    feedforward (``step`` with no trial active). :meth:`begin_trial` takes the
+    feedforward (``step`` with no trial active), after an aborted trial where the
+    stage was when the abort ramp ended. :meth:`begin_trial` takes the
     whole reference and feedforward (computed at the trial boundary);
     :meth:`step` then allocates nothing: it reads Python lists and writes into
     preallocated record arrays.
