@@ -235,3 +235,29 @@ def test_realtime_plant_does_not_run_away_when_the_controller_dies(tmp_path):
     assert abs(tail[-1] - tail[-50]) < 1e-6, 'the stage has not come to rest'
     print(f'controller killed at y = {tail[0] * 1e3:.2f} mm: max |y| afterwards '
           f'{max(abs(y) for y in tail) * 1e3:.2f} mm, at rest at {tail[-1] * 1e3:.2f} mm')
+
+
+@pytest.mark.timeout(180)
+def test_a_restarted_controller_serves_the_learner_again(tmp_path):
+    # kill -9 leaves the dead controller's services matched in the learner's clients
+    # until the DDS lease runs out (~20 s); the learner must reach the new one at once.
+    data = config_dict(learner={'ilc.trials': 1, 'trial_timeout': 10.0})
+    params = write_config(tmp_path / 'params.yaml', data)
+    with ros_context() as ros:
+        with node_set(ros, params, ('plant_simulator', 'ilc_learner')) as (client, procs):
+            with launched([node_command('controller', params)], ros.env,
+                          names=['controller']) as (first,):
+                client.wait_for_nodes(['controller'])
+                ok, reply = client.trigger('ilc_learner/run_ilc', timeout=60.0)
+                assert ok, f'{reply}\n{client.logs()}'
+                kill9(first)
+            with launched([node_command('controller', params)], ros.env,
+                          names=['controller_restarted']) as (second,):
+                client.wait_for_nodes(['controller'])
+                started = time.monotonic()
+                ok, reply = client.trigger('ilc_learner/run_ilc', timeout=60.0)
+                elapsed = time.monotonic() - started
+                assert ok, f'{reply}\n{client.logs()}\n{second.log}'
+                assert all(p.running() for p in procs) and second.running()
+    assert elapsed < 15.0, elapsed  # not the ~20 s lease of the dead controller
+    print(f'run_ilc through the restarted controller took {elapsed:.1f} s')

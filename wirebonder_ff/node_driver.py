@@ -29,7 +29,7 @@ import yaml
 
 from .nodes.common import record_qos
 from .nodes.controller import record_from_message
-from .nodes.ilc_learner import _parameter_msg, ControllerBackend
+from .nodes.ilc_learner import _parameter_msg, call_service, ControllerBackend
 from .ros_domains import allocate_domain_id
 
 __all__ = ['NodeSetDriver']
@@ -147,7 +147,7 @@ class NodeSetDriver:
                 pass
 
     def _call(self, service, timeout=3600.0):
-        resp = self.backend._call(self._learner[service], Trigger.Request(), timeout)
+        resp = call_service(self._learner[service], Trigger.Request(), timeout)
         info = yaml.safe_load(resp.message) if resp.message else {}
         if not resp.success:
             raise RuntimeError(f'ilc_learner/{service} failed: {info.get("error", info)}')
@@ -162,7 +162,7 @@ class NodeSetDriver:
             else:
                 params.append(_parameter_msg(name, value))
         req = SetParametersAtomically.Request(parameters=params)
-        result = self.backend._call(self._learner_params, req).result
+        result = call_service(self._learner_params, req, 5.0).result
         if not result.successful:
             raise RuntimeError(f'ilc_learner refused {sorted(values)}: {result.reason}')
 

@@ -80,6 +80,29 @@ def _value_of(pv):
     return list(value) if pv.type == ParameterType.PARAMETER_DOUBLE_ARRAY else value
 
 
+def call_service(client, request, timeout):
+    """
+    Call a service from a thread other than the executor's; wait at most ``timeout``.
+
+    Raises
+    ------
+    ControllerUnavailable
+        No server within ``timeout`` seconds, or no answer within ``timeout``.
+
+    """
+    if not client.wait_for_service(timeout_sec=timeout):
+        raise ControllerUnavailable(f'{client.srv_name} is not available '
+                                    f'(waited {timeout:g} s)')
+    future = client.call_async(request)
+    done = threading.Event()
+    future.add_done_callback(lambda _: done.set())
+    if not done.wait(timeout):
+        client.remove_pending_request(future)
+        raise ControllerUnavailable(f'{client.srv_name} did not answer within '
+                                    f'{timeout:g} s')
+    return future.result()
+
+
 class ControllerBackend:
     """
     Trial backend (see :mod:`wirebonder_ff.core.learning`) through the controller.
@@ -98,14 +121,9 @@ class ControllerBackend:
     def __init__(self, node, controller, timeout):
         self.node = node
         self.timeout = timeout
-        group = ReentrantCallbackGroup()
-        self._get = node.create_client(GetParameters, f'{controller}/get_parameters',
-                                       callback_group=group)
-        self._set = node.create_client(SetParametersAtomically,
-                                       f'{controller}/set_parameters_atomically',
-                                       callback_group=group)
-        self._start = node.create_client(Trigger, f'{controller}/start_trial',
-                                         callback_group=group)
+        self.controller = controller
+        self._group = ReentrantCallbackGroup()
+        self._clients = {}
         self._records = {}
         self._cond = threading.Condition()
         self.bad_records = 0
@@ -129,24 +147,47 @@ class ControllerBackend:
                 self._records.pop(next(iter(self._records)))
             self._cond.notify_all()
 
-    def _call(self, client, request, timeout=5.0):
-        if not client.wait_for_service(timeout_sec=timeout):
-            raise ControllerUnavailable(f'{client.srv_name} is not available '
-                                        f'(waited {timeout:g} s)')
-        future = client.call_async(request)
-        done = threading.Event()
-        future.add_done_callback(lambda _: done.set())
-        if not done.wait(timeout):
-            client.remove_pending_request(future)
-            raise ControllerUnavailable(f'{client.srv_name} did not answer within '
-                                        f'{timeout:g} s')
-        return future.result()
+    _SERVICES = {'get_parameters': GetParameters,
+                 'set_parameters_atomically': SetParametersAtomically,
+                 'start_trial': Trigger}
+
+    def _client(self, service):
+        client = self._clients.get(service)
+        if client is None:
+            client = self.node.create_client(self._SERVICES[service],
+                                             f'{self.controller}/{service}',
+                                             callback_group=self._group)
+            self._clients[service] = client
+        return client
+
+    def _forget_clients(self):
+        # A controller killed by SIGKILL stays matched (and may get the requests)
+        # until its DDS lease runs out; new clients match the running one only.
+        for client in self._clients.values():
+            self.node.destroy_client(client)
+        self._clients = {}
+
+    def _call(self, service, request, timeout=5.0):
+        for attempt in (1, 2):
+            client = self._client(service)
+            try:
+                return call_service(client, request, timeout)
+            except ControllerUnavailable:
+                if not client.service_is_ready():
+                    raise  # no server at all
+            self._forget_clients()
+            if attempt == 1:
+                self.node.get_logger().warning(
+                    f'{client.srv_name} did not answer within {timeout:g} s: asking again '
+                    'with new clients (was the controller restarted?)')
+        raise ControllerUnavailable(f'{client.srv_name} did not answer within {timeout:g} s '
+                                    '(twice, the second time with new clients)')
 
     def refresh(self):
         """Read the controller's servo rate, gains and task settle time."""
         names = ['servo_rate_hz', 'feedback.kp', 'feedback.ki', 'feedback.kd',
                  'feedback.tau', 'task.settle']
-        resp = self._call(self._get, GetParameters.Request(names=names))
+        resp = self._call('get_parameters', GetParameters.Request(names=names))
         if len(resp.values) != len(names):
             raise ControllerUnavailable('the controller did not return its parameters')
         values = {n: _value_of(v) for n, v in zip(names, resp.values)}
@@ -158,7 +199,7 @@ class ControllerBackend:
         """Set controller parameters atomically; raise LearningError if refused."""
         req = SetParametersAtomically.Request(
             parameters=[_parameter_msg(k, v) for k, v in values.items()])
-        result = self._call(self._set, req).result
+        result = self._call('set_parameters_atomically', req).result
         if not result.successful:
             raise LearningError(f'the controller refused {sorted(values)}: {result.reason}')
 
@@ -170,7 +211,7 @@ class ControllerBackend:
             values['feedforward.signal'] = list(spec.signal)
         self.set_parameters(values)
         asked = time.monotonic()
-        resp = self._call(self._start, Trigger.Request())
+        resp = self._call('start_trial', Trigger.Request())
         info = yaml.safe_load(resp.message) if resp.message else {}
         if not resp.success:
             raise LearningError(f'the controller refused the trial: {info.get("error", info)}')
