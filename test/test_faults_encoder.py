@@ -278,7 +278,8 @@ def test_bad_encoder_samples_give_bounded_commands_and_are_reported(tmp_path, mo
 @pytest.mark.timeout(60)
 def test_the_controller_serves_a_restarted_plant(tmp_path):
     # The test process plays the plant: the default 5 s stall watchdog, so a loaded
-    # machine pausing this process does not abort the trial (seen with 1 s).
+    # machine pausing this process does not abort the trial (with 1 s the second trial
+    # came back aborted once under load, most likely stalled).
     data = config_dict()
     config = config_from_dict(data)
     params = write_config(tmp_path / 'params.yaml', data)
