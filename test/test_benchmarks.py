@@ -100,6 +100,12 @@ def test_loop_realtime_runs():
     assert result['samples'] > 0
     # <= 1 with the plant's missed_samples; late + overruns (older plants) may count twice.
     assert 0.0 <= result['deadline_miss_fraction'] <= 2.0
+    # The plain-rclpy floor of the same run, and the scheduling the servo processes got.
+    for key in ('floor_miss_fraction', 'floor_late_fraction', 'floor_overrun_fraction'):
+        assert 0.0 <= result[key] <= 1.0, (key, result[key])
+    assert result['floor_miss_fraction'] <= \
+        result['floor_late_fraction'] + result['floor_overrun_fraction'] + 1e-12
+    assert result['scheduling'].startswith(('SCHED_FIFO', 'SCHED_OTHER')), result['scheduling']
 
 
 def test_bad_arguments_end_with_a_json_error(capsys):
