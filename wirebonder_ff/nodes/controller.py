@@ -298,8 +298,7 @@ class ControllerNode(Node):
             self._check_applied = (t_ns, u)  # did the plant apply it? (next sample)
         self.stats.tick(time.monotonic())
         if in_trial:
-            if self.values['monitoring.publish'] and k < len(servo._r) and \
-                    not servo.homing_active:
+            if self.values['monitoring.publish'] and recording:
                 self._monitor_sample(k)
             if not servo.active:
                 self._finish_trial()
