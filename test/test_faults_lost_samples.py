@@ -4,15 +4,17 @@ Lost samples: a relay process between plant and controller drops messages.
 The plant publishes on ``encoder_raw`` (``-r encoder:=encoder_raw``) and/or the
 controller on ``current_command_raw``; a relay process (the inline script :data:`RELAY`,
 run with this interpreter) forwards them to the names the other side listens on and
-drops a seeded random 5 % of them.
+drops a seeded random 5 % of them. In realtime the relay runs under SCHED_FIFO like the
+servo processes (a network does not wait for CPU time; starved, it delayed samples by
+milliseconds and a trial aborted).
 
 - lockstep, both directions: the plant's heartbeat republishes the sample it waits on
   (the controller answers a repeated stamp again), so a lost encoder sample or command
   only costs time: every trial completes with ``meta['lost'] == 0``, and run_ilc gives
   the offline core's trials number for number.
 - realtime (1 kHz), encoder: the controller counts the stamps it never saw in
-  ``meta['lost']`` (on this loaded machine far more than the relay's 5 %: the relay's
-  and the controller's depth-1 queues lose samples too); ``ilc_learner`` learns from no
+  ``meta['lost']`` (4-7 % of 139 samples here: the relay's 5 % and what the depth-1
+  queues lose on a busy machine); ``ilc_learner`` learns from no
   trial above ``ilc.max_bad_fraction`` and fails run_ilc with the reason after three in
   a row (which trials are learned from: test_faults_learner_node.py).
 - realtime, commands: the plant counts every sample whose command was dropped as late
@@ -41,12 +43,14 @@ import time
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from sensor_msgs.msg import JointState
-from wirebonder_ff.nodes.common import servo_qos
+from wirebonder_ff.nodes.common import realtime_scheduling, servo_qos
 
 mode, fraction, seed = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
 pairs = [arg.split(':') for arg in sys.argv[4:]]
 rclpy.init()
 node = rclpy.create_node('relay')
+if mode == 'realtime':  # the network's stand-in keeps up with the servo processes
+    realtime_scheduling(node, 50)
 qos = servo_qos(mode)
 rng = random.Random(seed)
 counts = {}
