@@ -5,8 +5,8 @@ The plant publishes on ``encoder_raw`` (``-r encoder:=encoder_raw``) and/or the
 controller on ``current_command_raw``; a relay process (the inline script :data:`RELAY`,
 run with this interpreter) forwards them to the names the other side listens on and
 drops a seeded random 5 % of them. In realtime the relay runs under SCHED_FIFO like the
-servo processes (a network does not wait for CPU time; starved, it delayed samples by
-milliseconds and a trial aborted).
+servo processes (a network does not wait for CPU time; on the normal scheduler behind
+them, a realtime trial here once aborted at the error limit, most likely from its delays).
 
 - lockstep, both directions: the plant's heartbeat republishes the sample it waits on
   (the controller answers a repeated stamp again), so a lost encoder sample or command
