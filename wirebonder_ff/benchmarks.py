@@ -842,7 +842,8 @@ def _pingpong_main(args):
         realtime_scheduling(node, args.priority)
     state = {'k': 0, 'sent': 0.0, 'first': None, 'start': None, 'k0': 0, 'end': 0.0,
              'seconds': args.seconds}
-    period_ns = 500_000
+    # Stamps of the samples: the rate's period when periodic, else 0.5 ms apart.
+    period_ns = int(round(1e9 / args.rate)) if args.rate > 0 else 500_000
     msg = JointState()
     msg.name = ['x']
     if args.role == 'echo':
@@ -952,7 +953,6 @@ def _pingpong_main(args):
 
     try:
         if args.role == 'drive' and args.rate > 0:
-            period_ns = int(round(1e9 / args.rate))
             result = periodic(args.seconds)
             print(json.dumps(result), flush=True)
             return 0

@@ -465,11 +465,10 @@ def poll_loop(nodes, executor, spin_period=0.02, spin_margin=2e-4, spin_budget=5
             executor.spin_once(timeout_sec=0.0)
             next_spin = time.monotonic() + spin_period
             continue
+        # Finite: either the executor's turn is ahead, or it waits for a deadline.
         wake = min(due - spin_margin, next_spin if next_spin > now else math.inf)
         if wake <= now:
             continue  # spin to the deadline
-        if wake == math.inf:
-            wake = now + spin_period
         if not handles:  # deadlines only
             time.sleep(wake - now)
             continue

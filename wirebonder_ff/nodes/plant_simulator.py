@@ -92,7 +92,6 @@ class PlantSimulatorNode(Node):
             self._publish_sample()
         else:
             self._next_deadline = None
-            self._u_applied = 0.0
             self.poll = self._realtime_poll  # run_nodes serves it with poll_loop
             self.poll_subscriptions = []  # commands are only needed at the deadline
             self.poll_deadline = lambda: self._next_deadline
@@ -175,12 +174,12 @@ class PlantSimulatorNode(Node):
         braked = False
         late = latest is None or latest[0] != self.plant.sample * self.period_ns
         if latest is not None:
-            self._u_applied = latest[1]  # zero-order hold of the newest command
+            self._applied = latest[1]  # zero-order hold of the newest command
             if not late:  # from publishing y_k to receiving u_k, on the system clock
                 self.stats.latency((latest[3] - self._published_wall_ns) * 1e-9)
             elif now - latest[2] > self.values['command_timeout']:
                 braked = True  # the controller is gone: amplifier off, dynamic brake
-                self._u_applied = 0.0
+                self._applied = 0.0
                 if not self.command_timeouts or self._latest is not self._timed_out:
                     self.get_logger().error('no command for more than command_timeout: '
                                             'current off, dynamic brake on')
@@ -188,8 +187,7 @@ class PlantSimulatorNode(Node):
                 self._timed_out = latest
         self.late_samples += late
         self.missed += late or overrun
-        self._applied = self._u_applied
-        self.plant.advance(self._u_applied, braked)
+        self.plant.advance(self._applied, braked)
         self._publish_sample()
         self._next_deadline = deadline + period
         if now - self._next_deadline > 10 * period:  # far behind: resynchronise
