@@ -284,13 +284,26 @@ def test_the_controller_serves_a_restarted_plant(tmp_path):
     config = config_from_dict(data)
     params = write_config(tmp_path / 'params.yaml', data)
     with ros_context() as ros:
-        with node_set(ros, params, ('controller',)) as (client, _):
+        with node_set(ros, params, ('controller',)) as (client, (controller,)):
             records, refused = collect_records(client)
             for run in range(2):  # the second plant starts from sample 0 again
                 plant = TestPlant(client.node, config, 'lockstep')
                 assert client.spin_until(plant.connected, 20.0), client.logs()
                 plant.send_sample()
                 plant.poll()
+                if run == 1:
+                    # This plant has no heartbeat: start the trial once the controller
+                    # has seen its first sample (else start_trial can overtake it, and
+                    # the trial answers the old plant's last sample instead).
+                    def followed():
+                        return 'plant restarted, following it' in controller.log
+
+                    for _ in range(10):  # resent: it may go out before DDS matched
+                        if client.spin_until(followed, 1.0):
+                            break
+                        plant.send_sample()
+                        plant.poll()
+                    assert followed(), client.logs()
                 ok, reply = client.trigger('controller/start_trial')
                 assert ok, reply
                 assert spin_until(client.ros, lambda: len(records) + len(refused) > run,
