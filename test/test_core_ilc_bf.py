@@ -8,7 +8,7 @@ import numpy as np
 from numpy.testing import assert_allclose
 import pytest
 
-from oracles import lifted_sp, small_config
+from fixtures import small_config
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback
 from wirebonder_ff.core.ilc_bf import BasisIlc, run_ilc_bf
@@ -18,6 +18,7 @@ from wirebonder_ff.core.reference import task_reference, TaskSpec
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
 from wirebonder_ff.core.simulation import ClosedLoop, FeedforwardSpec, ServoController
 from wirebonder_ff.core.wiener import feedforward_basis, WienerFit
+from wirebonder_ff.oracles import lifted_sp
 
 CONFIG = config_from_dict({})
 TRUTH = CONFIG.plant                      # m 0.9 kg, Kf 15 N/A, d 3 N s/m, i_max 10 A

@@ -16,13 +16,13 @@ import numpy as np
 from numpy.testing import assert_allclose
 import pytest
 
-from oracles import (dense_noilc, end_weights, lifted_sp, lq_tracking_loop, noise_floor,
-                     plain_scan, shared_learner, small_config, TWO_MOVES)
+from fixtures import noise_floor, shared_learner, small_config, TWO_MOVES
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.learning import FeedforwardLearner, SimulationBackend
 from wirebonder_ff.core.noilc import _chunked_scan, noilc_update, NoilcSolution, NoilcSolver
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
 from wirebonder_ff.core.simulation import FeedforwardSpec
+from wirebonder_ff.oracles import dense_noilc, end_weights, lifted_sp, lq_tracking_loop, plain_scan
 
 N = 2000
 CONFIG = config_from_dict({})

@@ -24,7 +24,7 @@ import functools
 
 import pytest
 
-from oracles import learning_case
+from fixtures import learning_case
 from wirebonder_ff.core.learning import LearningError
 
 pytestmark = pytest.mark.slow

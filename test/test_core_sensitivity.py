@@ -9,12 +9,12 @@ import pytest
 from scipy.linalg import svdvals
 from scipy.sparse.linalg import svds
 
-from oracles import lifted, lifted_sp, markov_parameters
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import pid_transfer_function, PidGains
 from wirebonder_ff.core.plant import discrete_model
 from wirebonder_ff.core.sensitivity import (closed_loop_process_sensitivity,
                                             ProcessSensitivity, StateSpaceFilter)
+from wirebonder_ff.oracles import lifted, lifted_sp, markov_parameters
 
 N = 2000
 CONFIG = config_from_dict({})

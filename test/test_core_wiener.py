@@ -8,7 +8,6 @@ from numpy.testing import assert_allclose
 import pytest
 from scipy.signal import dlsim
 
-from oracles import lifted_sp
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.plant import discrete_model, PlantParameters
 from wirebonder_ff.core.reference import task_reference, TaskSpec
@@ -17,6 +16,7 @@ from wirebonder_ff.core.wiener import (_ACCEL_TAPS, _Problem, control_relevant_c
                                        cost_landscape, DOMAIN_MARGIN, feedforward_basis,
                                        feedforward_operator, fit_linear, fit_wiener,
                                        wiener_feedforward, wiener_nonlinearity, WienerFit)
+from wirebonder_ff.oracles import lifted_sp
 
 TS = 5e-4
 THETA = np.array([0.2, 0.06])  # d/Kf, m/Kf of the default plant

@@ -1,15 +1,13 @@
 """
-Test-only oracles: dense lifted operators and plain-loop reference implementations.
+Test fixtures: small configurations, the noise floor and shared closed-loop learning runs.
 
-Nothing here is used by the package. The lifted (N x N) matrices are built from
-Markov parameters computed by iterating the state-space model directly, so they
-share no code with the sosfilt-based operators of the core.
+The dense oracles the tests compare against (lifted operators, plain-loop
+solutions) are in :mod:`wirebonder_ff.oracles`.
 """
 
 import math
 
 import numpy as np
-from scipy.linalg import toeplitz
 
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback
@@ -17,113 +15,7 @@ from wirebonder_ff.core.learning import FeedforwardLearner, SimulationBackend
 from wirebonder_ff.core.plant import HammersteinPlant, PlantParameters
 from wirebonder_ff.core.simulation import run_trial, ServoController
 
-__all__ = ['markov_parameters', 'lifted', 'lifted_sp', 'end_weights', 'dense_noilc',
-           'lq_tracking_loop', 'plain_scan', 'small_config', 'noise_floor', 'TWO_MOVES',
-           'shared_learner', 'learning_case']
-
-
-def markov_parameters(a, b, c, d, n):
-    """Return ``h(0) = D``, ``h(k) = C A^(k-1) B`` for k = 1 .. n-1, by iteration."""
-    a = np.atleast_2d(np.asarray(a, dtype=float))
-    x = np.asarray(b, dtype=float).reshape(-1)
-    c = np.asarray(c, dtype=float).reshape(-1)
-    h = np.empty(n)
-    h[0] = float(np.asarray(d, dtype=float).reshape(-1)[0])
-    for k in range(1, n):
-        h[k] = c @ x
-        x = a @ x
-    return h
-
-
-def lifted(h):
-    """Lower-triangular Toeplitz convolution matrix of eq. 1 from ``h(0 .. N-1)``."""
-    return toeplitz(h, np.zeros(len(h)))
-
-
-def lifted_sp(sp, n):
-    """Lifted matrix of an operator with state-space attributes ``a, b, c, d``."""
-    return lifted(markov_parameters(sp.a, sp.b, sp.c, sp.d, n))
-
-
-def end_weights(n, end_samples, end_weight, ramp=0):
-    """
-    Return the NOILC weight profile ``w_k`` of a trial of ``n`` samples.
-
-    ``w_k = 1`` before the last ``end_samples`` samples; in them ``end_weight``,
-    except that over the first ``ramp`` samples of the window it rises
-    geometrically, ``end_weight ** (j / ramp)`` for j = 1 .. ramp.
-    """
-    w = np.ones(n)
-    m = min(end_samples, n)
-    if m:
-        window = np.full(end_samples, float(end_weight))
-        if ramp:
-            window[:ramp] = end_weight ** (np.arange(1, ramp + 1) / ramp)
-        w[n - m:] = window[end_samples - m:]
-    return w
-
-
-def dense_noilc(g, b, wf, we, w, gram=None):
-    """
-    ``f = (we G^T G + wf diag(w))^-1 we G^T b`` (normal equations, rescaled).
-
-    ``gram`` may pass a precomputed ``G^T G`` (the same for every weight).
-    """
-    scale = np.max(np.abs(g)) or 1.0  # any scale of G keeps the numbers O(1)
-    gs = g / scale
-    gram = gs.T @ gs if gram is None else gram / scale ** 2
-    lhs = we * gram + (wf / scale ** 2) * np.diag(w)
-    rhs = we * gs.T @ (b / scale)
-    return np.linalg.solve(lhs, rhs)
-
-
-def lq_tracking_loop(a, b, c, d, target, lam):
-    """
-    Finite-horizon LQ tracking by the textbook recursions, one plain loop per sweep.
-
-    Minimises ``sum_k (target_k - C x_k - D f_k)^2 + lam_k f_k^2`` subject to
-    ``x_(k+1) = A x_k + B f_k``, ``x_0 = 0``: backward Riccati recursion from
-    ``P_N = 0`` with time-varying gains, costate sweep from ``s_N = 0``, then the
-    forward state sweep. O(N) time, O(N n) memory.
-    """
-    a = np.atleast_2d(np.asarray(a, dtype=float))
-    bv = np.asarray(b, dtype=float).reshape(-1)
-    cv = np.asarray(c, dtype=float).reshape(-1)
-    dv = float(np.asarray(d, dtype=float).reshape(-1)[0])
-    target = np.asarray(target, dtype=float)
-    lam = np.broadcast_to(np.asarray(lam, dtype=float), target.shape)
-    n_samples, n = target.size, a.shape[0]
-    gains = np.empty((n_samples, n))
-    offsets = np.empty(n_samples)
-    p = np.zeros((n, n))
-    s = np.zeros(n)
-    qcc = np.outer(cv, cv)
-    for k in range(n_samples - 1, -1, -1):
-        pb = p @ bv
-        r = dv * dv + lam[k] + bv @ pb
-        kk = (pb @ a + dv * cv) / r
-        gains[k] = kk
-        offsets[k] = (dv * target[k] + bv @ s) / r
-        a_cl = a - np.outer(bv, kk)
-        s = a_cl.T @ s + (cv - dv * kk) * target[k]
-        p = qcc + a.T @ p @ a - np.outer(kk, kk) * r
-        p = 0.5 * (p + p.T)
-    f = np.empty(n_samples)
-    x = np.zeros(n)
-    for k in range(n_samples):
-        f[k] = offsets[k] - gains[k] @ x
-        x = a @ x + bv * f[k]
-    return f
-
-
-def plain_scan(ms, w, z0):
-    """States ``z_t`` (before step t) of ``z_(t+1) = M_t z_t + w_t``, and ``z_T``."""
-    z = np.asarray(z0, dtype=float).copy()
-    out = np.empty_like(w)
-    for t in range(w.shape[0]):
-        out[t] = z
-        z = ms[t] @ z + w[t]
-    return out, z
+__all__ = ['small_config', 'noise_floor', 'TWO_MOVES', 'shared_learner', 'learning_case']
 
 
 def small_config(controller=None, plant=None, learner=None):
