@@ -87,7 +87,7 @@ def decoded_records(client):
     """Collect trial ids from ``trial/record`` (a record that does not decode is counted)."""
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float64MultiArray
-    from wirebonder_ff.nodes.controller import record_from_message
+    from wirebonder_ff.nodes.messages import record_from_message
     seen = {'ids': [], 'refused': 0, 'aborted': 0}
 
     def decode(msg):

@@ -313,7 +313,7 @@ class NodeClient:
         """Collect decoded trial records (reliable, transient local, deep queue)."""
         from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
         from std_msgs.msg import Float64MultiArray
-        from wirebonder_ff.nodes.controller import record_from_message
+        from wirebonder_ff.nodes.messages import record_from_message
         qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
         return self.collect(Float64MultiArray, topic, qos, record_from_message)

@@ -29,7 +29,7 @@ from sensor_msgs.msg import JointState
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import design_pid
 from wirebonder_ff.core.plant import HammersteinPlant
-from wirebonder_ff.nodes.common import ns_to_stamp, servo_qos, stamp_to_ns
+from wirebonder_ff.nodes.messages import ns_to_stamp, servo_qos, stamp_to_ns
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -158,7 +158,7 @@ def collect_records(client):
     """
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float64MultiArray
-    from wirebonder_ff.nodes.controller import record_from_message
+    from wirebonder_ff.nodes.messages import record_from_message
     records, refused = [], []
 
     def decode(msg):

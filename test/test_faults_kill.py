@@ -30,7 +30,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, String
 from test_faults_encoder import collect_records
 from wirebonder_ff.core.feedback import design_pid
-from wirebonder_ff.nodes.common import servo_qos
+from wirebonder_ff.nodes.messages import servo_qos
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

@@ -43,7 +43,8 @@ import time
 import rclpy
 from rclpy.executors import ExternalShutdownException
 from sensor_msgs.msg import JointState
-from wirebonder_ff.nodes.common import realtime_scheduling, servo_qos
+from wirebonder_ff.nodes.executors import realtime_scheduling
+from wirebonder_ff.nodes.messages import servo_qos
 
 mode, fraction, seed = sys.argv[1], float(sys.argv[2]), int(sys.argv[3])
 pairs = [arg.split(':') for arg in sys.argv[4:]]

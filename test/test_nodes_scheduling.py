@@ -15,7 +15,7 @@ import pytest
 
 CHILD = textwrap.dedent("""
     import json, os, threading, types
-    from wirebonder_ff.nodes.common import _normal_scheduling, realtime_scheduling
+    from wirebonder_ff.nodes.executors import _normal_scheduling, realtime_scheduling
 
     warnings = []
     logger = types.SimpleNamespace(warning=warnings.append)

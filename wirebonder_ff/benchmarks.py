@@ -832,13 +832,13 @@ def _pingpong_main(args):
                                  SingleThreadedExecutor)
     from sensor_msgs.msg import JointState
 
-    from .nodes.common import ns_to_stamp, servo_qos, stamp_to_ns
+    from .nodes.messages import ns_to_stamp, servo_qos, stamp_to_ns
 
     rclpy.init()
     node = rclpy.create_node(f'pingpong_{args.role}')
     qos = servo_qos(args.qos)
     if args.priority:
-        from .nodes.common import realtime_scheduling
+        from .nodes.executors import realtime_scheduling
         realtime_scheduling(node, args.priority)
     state = {'k': 0, 'sent': 0.0, 'first': None, 'start': None, 'k0': 0, 'end': 0.0,
              'seconds': args.seconds}
@@ -919,7 +919,7 @@ def _pingpong_main(args):
 
     def periodic(seconds):
         # Like the plant: sleep to an absolute deadline, take the newest answer, send k.
-        from .nodes.common import take
+        from .nodes.executors import take
         period = 1.0 / args.rate
         n = int(round(seconds / period))
         late = overruns = missed = 0
@@ -1075,8 +1075,7 @@ class _LockstepNodeSet:
         from std_msgs.msg import Float64MultiArray
         from std_srvs.srv import Trigger
 
-        from .nodes.common import record_qos
-        from .nodes.controller import record_from_message
+        from .nodes.messages import record_from_message, record_qos
 
         self.phase = phase
         self.label = '+'.join(executables)
@@ -1312,8 +1311,7 @@ def bench_realtime(rate, seconds, trials=False, config_path=DEFAULT_CONFIG, warm
         if trials:
             from std_msgs.msg import Float64MultiArray
 
-            from .nodes.common import record_qos
-            from .nodes.controller import record_from_message
+            from .nodes.messages import record_from_message, record_qos
 
             def on_record(msg):
                 meta = record_from_message(msg).meta

@@ -46,7 +46,8 @@ def _call(node, name, timeout):
 
 def _param(node, action, target, name, value, timeout):
     from rcl_interfaces.srv import GetParameters, SetParameters
-    from rclpy.parameter import Parameter
+
+    from .nodes.parameters import parameter_message, parameter_value
     if action == 'get':
         client = node.create_client(GetParameters, f'{target}/get_parameters')
         if not client.wait_for_service(timeout_sec=10.0):
@@ -55,22 +56,17 @@ def _param(node, action, target, name, value, timeout):
         if not resp.values or resp.values[0].type == 0:
             print(f'Parameter not set: {name}')
             return 1
-        print(f'Parameter value is: {Parameter.from_parameter_msg(_named(name, resp)).value}')
+        print(f'Parameter value is: {parameter_value(resp.values[0])}')
         return 0
     parsed = yaml.safe_load(value)
     client = node.create_client(SetParameters, f'{target}/set_parameters')
     if not client.wait_for_service(timeout_sec=10.0):
         raise TimeoutError(f'{target} is not available')
-    req = SetParameters.Request(parameters=[Parameter(name, value=parsed).to_parameter_msg()])
+    req = SetParameters.Request(parameters=[parameter_message(name, parsed)])
     result = _wait(node, client.call_async(req), timeout).results[0]
     print('Set parameter successful' if result.successful
           else f'Setting parameter failed: {result.reason}')
     return 0 if result.successful else 1
-
-
-def _named(name, resp):
-    from rcl_interfaces.msg import Parameter as ParameterMsg
-    return ParameterMsg(name=name, value=resp.values[0])
 
 
 def _echo(node, topic, count, timeout):

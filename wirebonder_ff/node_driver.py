@@ -27,9 +27,9 @@ from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import Trigger
 import yaml
 
-from .nodes.common import record_qos
-from .nodes.controller import record_from_message
-from .nodes.ilc_learner import _parameter_msg, call_service, ControllerBackend
+from .nodes.controller_client import call_service, ControllerBackend
+from .nodes.messages import record_from_message, record_qos
+from .nodes.parameters import parameter_message as _parameter_msg
 from .ros_domains import allocate_domain_id
 
 __all__ = ['NodeSetDriver']

@@ -7,8 +7,8 @@ single-threaded executor (no inter-process transport on the servo path), the
 learner runs in a multi-threaded executor on its own thread.
 """
 
-from .common import run_nodes
 from .controller import ControllerNode
+from .executors import run_nodes
 from .ilc_learner import IlcLearnerNode
 from .plant_simulator import PlantSimulatorNode
 

@@ -18,27 +18,28 @@ never in the middle of a trial. ``reference``, ``tracking_error`` and
 ``monitoring.publish`` is true.
 """
 
-import json
 import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
+from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
-from .common import (check_overrides, declare_from_table, LoopStatistics, ParameterGuard,
-                     publish_status, realtime_scheduling, record_qos, run_node, servo_qos,
-                     stamp_to_ns, take, yaml_reply)
+from .executors import realtime_scheduling, run_node, take
+from .messages import (publish_status, record_message, record_qos, servo_qos, stamp_to_ns,
+                       yaml_reply)
+from .parameters import check_overrides, declare_from_table, ParameterGuard
 from ..core.config import gains_from, homing_from, task_from
 from ..core.feedback import DiscreteFeedback
+from ..core.loop_statistics import LoopStatistics
 from ..core.reference import task_reference
 from ..core.simulation import compute_feedforward, FeedforwardSpec, ServoController
+from ..processes import CONTROLLER
 
-__all__ = ['ControllerNode', 'record_message', 'record_from_message', 'trial_inputs', 'main']
+__all__ = ['ControllerNode', 'trial_inputs', 'main']
 
 
 def _feedforward_spec(values):
@@ -86,69 +87,10 @@ def trial_inputs(values, sample_time):
     return task, r, f, clipped
 
 
-def record_message(record):
-    """
-    Encode a TrialRecord as std_msgs/Float64MultiArray.
-
-    Parameters
-    ----------
-    record : wirebonder_ff.core.simulation.TrialRecord
-        The trial.
-
-    Returns
-    -------
-    std_msgs.msg.Float64MultiArray
-        Rows r, y, e, f, u; metadata as JSON in ``layout.dim[0].label``.
-
-    """
-    signals = record.signals
-    msg = Float64MultiArray()
-    rows, n = signals.shape
-    msg.layout.dim = [MultiArrayDimension(label=json.dumps(record.meta), size=rows,
-                                          stride=rows * n),
-                      MultiArrayDimension(label='sample', size=n, stride=n)]
-    msg.data = np.ascontiguousarray(signals, dtype=float).ravel()
-    return msg
-
-
-def record_from_message(msg):
-    """
-    Decode and validate a ``trial/record`` message.
-
-    Returns
-    -------
-    wirebonder_ff.core.simulation.TrialRecord
-        The trial.
-
-    Raises
-    ------
-    ValueError
-        If the layout, the sizes or the metadata are not those of a trial record,
-        or a value is not finite.
-
-    """
-    from ..core.simulation import TrialRecord
-    dims = msg.layout.dim
-    if len(dims) != 2 or dims[0].size != 5:
-        raise ValueError('a trial record has 2 dimensions, the first of size 5')
-    try:
-        meta = json.loads(dims[0].label)
-    except json.JSONDecodeError as err:
-        raise ValueError(f'trial metadata is not JSON: {err}') from None
-    n = int(dims[1].size)
-    data = np.asarray(msg.data, dtype=float)
-    if (n < 1 and not meta.get('aborted')) or data.size != 5 * n or meta.get('samples', n) < n:
-        raise ValueError(f'trial record has {data.size} values for 5 x {n} samples')
-    signals = data.reshape(5, n)
-    if not np.all(np.isfinite(signals)):
-        raise ValueError('trial record has non-finite values')
-    return TrialRecord(signals=signals, meta=meta)
-
-
 class ControllerNode(Node):
     """The controller node (see the module docstring)."""
 
-    def __init__(self, name='controller', **kwargs):
+    def __init__(self, name=CONTROLLER, **kwargs):
         super().__init__(name, **kwargs)
         # Parameters.
         self.values = declare_from_table(self, 'controller')

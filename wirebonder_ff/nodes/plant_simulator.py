@@ -38,11 +38,13 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
-from .common import (check_overrides, declare_from_table, LoopStatistics, ns_to_stamp,
-                     ParameterGuard, publish_status, realtime_scheduling, run_node, servo_qos,
-                     stamp_to_ns, take_with_info)
+from .executors import realtime_scheduling, run_node, take_with_info
+from .messages import ns_to_stamp, publish_status, servo_qos, stamp_to_ns
+from .parameters import check_overrides, declare_from_table, ParameterGuard
 from ..core.config import Config, node_defaults
+from ..core.loop_statistics import LoopStatistics
 from ..core.plant import HammersteinPlant
+from ..processes import PLANT_SIMULATOR
 
 __all__ = ['PlantSimulatorNode', 'main']
 
@@ -50,7 +52,7 @@ __all__ = ['PlantSimulatorNode', 'main']
 class PlantSimulatorNode(Node):
     """The plant simulator node (see the module docstring)."""
 
-    def __init__(self, name='plant_simulator', **kwargs):
+    def __init__(self, name=PLANT_SIMULATOR, **kwargs):
         super().__init__(name, **kwargs)
         # Parameters.
         self.values = declare_from_table(self, 'plant_simulator')
