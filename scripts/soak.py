@@ -27,20 +27,19 @@ import argparse
 import json
 from pathlib import Path
 import signal
-import sys
 import tempfile
 import time
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / 'test'))  # the ROS test harness: domains, processes
+from wirebonder_ff.processes import (command, DEFAULT_CONFIG, executable, NODE_NAMES,
+                                     ProcessGroup, ros_context, write_params_file)
 
-NODES = ('plant_simulator', 'controller', 'ilc_learner')
+NODES = NODE_NAMES
 
 
 def parse_args(argv=None):
     """Parse the command line."""
     parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
-    parser.add_argument('--config', type=Path, default=REPO / 'config' / 'wirebonder_ff.yaml',
+    parser.add_argument('--config', type=Path, default=DEFAULT_CONFIG,
                         help='node-set configuration (node: ros__parameters: form)')
     parser.add_argument('--trials', type=int, default=200, help='trials in all')
     parser.add_argument('--warmup', type=int, default=10,
@@ -58,23 +57,71 @@ def parse_args(argv=None):
 def build_params(args, folder):
     """Write the params file: the configuration, its task shortened, state in ``folder``."""
     import yaml
-    from node_client import write_config
-    data = yaml.safe_load(args.config.read_text(encoding='utf-8'))
-    data = {node: data[node] for node in NODES if node in data}
-    for node in NODES:
-        data.setdefault(node, {'ros__parameters': {}})
-    ctrl = data['controller']['ros__parameters']
+    data = yaml.safe_load(args.config.read_text(encoding='utf-8')) or {}
+    ctrl = dict((data.get('controller') or {}).get('ros__parameters') or {})
+    overrides = {'controller': {}, 'ilc_learner': {'ilc.trials': int(args.ilc_trials),
+                                                   'state_dir': str(folder / 'learner_state')}}
     if args.moves > 0:
         for key in ('task.distances', 'task.accelerations'):
             if key in ctrl:
-                ctrl[key] = list(ctrl[key])[:args.moves]
+                overrides['controller'][key] = list(ctrl[key])[:args.moves]
     if args.settle >= 0.0:
-        ctrl['task.settle'] = float(args.settle)
-    learner = data['ilc_learner']['ros__parameters']
-    learner['ilc.trials'] = int(args.ilc_trials)
-    learner['state_dir'] = str(folder / 'learner_state')
+        overrides['controller']['task.settle'] = float(args.settle)
+    ctrl.update(overrides['controller'])
     task = {k: v for k, v in ctrl.items() if k.startswith('task.')}
-    return write_config(folder / 'soak_params.yaml', data), task
+    return write_params_file(folder / 'soak_params.yaml', data, overrides, nodes=NODES), task
+
+
+class SoakClient:
+    """The soak's rclpy node: Trigger calls to the node set, spun in this thread."""
+
+    def __init__(self, ros, group):
+        from rcl_interfaces.srv import GetParameters
+        from rclpy.executors import SingleThreadedExecutor
+        from std_srvs.srv import Trigger
+        self.group = group
+        self.node = ros.create_node('soak_client')
+        self._request = Trigger.Request
+        self._triggers = {name: self.node.create_client(Trigger, name)
+                          for name in ('controller/start_trial', 'ilc_learner/run_ilc')}
+        self._ready = [self.node.create_client(GetParameters, f'{node}/get_parameters')
+                       for node in NODES] + list(self._triggers.values())
+        self.executor = SingleThreadedExecutor(context=ros.context)
+        self.executor.add_node(self.node)
+
+    def spin_until(self, predicate, timeout):
+        """Spin until ``predicate()`` holds; return whether it did within ``timeout`` [s]."""
+        deadline = time.monotonic() + timeout
+        while not predicate():
+            if time.monotonic() > deadline:
+                return False
+            self.executor.spin_once(timeout_sec=0.02)
+        return True
+
+    def wait_for_nodes(self, timeout=60.0):
+        """Wait until the parameter and Trigger services of the three nodes answer."""
+        deadline = time.monotonic() + timeout
+        for client in self._ready:
+            if not self.spin_until(client.service_is_ready, deadline - time.monotonic()):
+                raise RuntimeError(f'{client.srv_name} did not come up within {timeout:g} s'
+                                   f'{self.logs()}')
+
+    def trigger(self, service, timeout=60.0):
+        """Call a Trigger service; return ``(success, reply parsed as YAML)``."""
+        import yaml
+        future = self._triggers[service].call_async(self._request())
+        if not self.spin_until(future.done, timeout):
+            raise RuntimeError(f'{service} did not answer within {timeout:g} s{self.logs()}')
+        response = future.result()
+        return response.success, (yaml.safe_load(response.message) or {})
+
+    def logs(self):
+        """Return the end of the node processes' output."""
+        return self.group.logs()
+
+    def close(self):
+        """Shut the executor down (the node goes with the ROS session)."""
+        self.executor.shutdown(timeout_sec=1.0)
 
 
 def rss_mb(pids):
@@ -107,21 +154,27 @@ def decoded_records(client):
 
 def soak(args):
     """Run the soak; return the summary dict."""
-    from node_client import node_set
-    from ros_harness import INSTALL_PREFIX, ros_context
-    for exe in NODES:
-        if not (INSTALL_PREFIX / 'lib' / 'wirebonder_ff' / exe).exists():
-            raise SystemExit(f'{exe} is not in {INSTALL_PREFIX}: run bash scripts/setup.sh')
+    try:
+        for exe in NODES:
+            executable(exe)
+    except FileNotFoundError as err:
+        raise SystemExit(str(err)) from None
     with tempfile.TemporaryDirectory(prefix='wbff_soak_') as tmp:
         params, task = build_params(args, Path(tmp))
         print(f'[soak] {args.trials} trials, task {task}, run_ilc of {args.ilc_trials} '
               f'trials after every 4 start_trial calls', flush=True)
-        with ros_context() as ros:
-            with node_set(ros, params) as (client, procs):
+        with ros_context(log_dir=Path(tmp) / 'ros_log') as ros, \
+                ProcessGroup(ros.env, Path(tmp) / 'logs') as group:
+            procs = [group.start(command(exe, params), exe) for exe in NODES]
+            client = SoakClient(ros, group)
+            try:
+                client.wait_for_nodes()
                 pids = {node: proc.pid for node, proc in zip(NODES, procs)}
                 print(f'[soak] domain {ros.domain_id}, pids {pids}', flush=True)
                 records = decoded_records(client)
                 return _run(args, client, procs, pids, records, task)
+            finally:
+                client.close()
 
 
 def _run(args, client, procs, pids, records, task):

@@ -2,25 +2,25 @@
 Test-side helpers for the node-set integration tests (``test_nodes_*.py``).
 
 Configurations are written as temporary YAML files in the ``node: ros__parameters:``
-form of ``config/``; the node set is started from the colcon install tree, as
-``ros2 run`` does, through :func:`ros_harness.launched`; the test talks to it with one
-rclpy node (:class:`NodeClient`): std_srvs/Trigger services, the rcl_interfaces
-parameter services and topic subscriptions.
+form of ``config/`` (:func:`wirebonder_ff.processes.write_params_file`); the node set
+is started from the colcon install tree, as ``ros2 run`` does, through
+:func:`ros_harness.launched`; the test talks to it with one rclpy node
+(:class:`NodeClient`): std_srvs/Trigger services, the rcl_interfaces parameter
+services and topic subscriptions.
 """
 
 import contextlib
-import copy
 import time
 
 import numpy as np
 from ros_harness import install_executable, launched, spin_until
-from wirebonder_ff.core.config import node_defaults
+from wirebonder_ff.processes import command, NODE_NAMES, write_params_file
 import yaml
 
 __all__ = ['NODES', 'SHORT_TASK', 'config_dict', 'write_config', 'node_command',
            'node_set', 'NodeClient', 'assert_records_agree']
 
-NODES = ('plant_simulator', 'controller', 'ilc_learner')
+NODES = NODE_NAMES
 """The three executables of the node set, in start order."""
 
 SHORT_TASK = {'task.distances': [0.01], 'task.accelerations': [50.0], 'task.dwell': 0.01,
@@ -76,13 +76,7 @@ def write_config(path, data, node_key=None):
         ``path``.
 
     """
-    data = copy.deepcopy(data)
-    learner = data.get('ilc_learner', {}).get('ros__parameters')
-    if learner is not None and 'state_dir' in node_defaults('ilc_learner'):
-        learner.setdefault('state_dir', str(path.parent / f'{path.stem}_learner_state'))
-    out = {(node_key(k) if node_key else k): v for k, v in data.items()}
-    path.write_text(yaml.safe_dump(out, sort_keys=False), encoding='utf-8')
-    return path
+    return write_params_file(path, data, node_key=node_key)
 
 
 def node_command(executable, params_file=None, ros_args=()):
@@ -99,10 +93,8 @@ def node_command(executable, params_file=None, ros_args=()):
         Further ``--ros-args`` arguments (``-r __ns:=/x``, ``-p name:=value``).
 
     """
-    cmd = [install_executable(executable), '--ros-args']
-    if params_file is not None:
-        cmd += ['--params-file', str(params_file)]
-    return cmd + list(ros_args)
+    install_executable(executable)  # skips the test without an install tree
+    return command(executable, params_file, ros_args)
 
 
 @contextlib.contextmanager

@@ -6,6 +6,8 @@ import time
 
 import pytest
 import ros_harness
+from wirebonder_ff import processes
+import yaml
 
 # A child that answers every std_msgs/String on 'ping' with 'pong:<data>' on 'pong'.
 ECHO_CHILD = r"""
@@ -66,6 +68,38 @@ def test_ros_env():
     assert 'ROS_LOCALHOST_ONLY' not in env
     assert env['AMENT_PREFIX_PATH'].split(os.pathsep) == [
         str(ros_harness.INSTALL_PREFIX), sys.prefix, '/opt/x']
+
+
+def test_ros_environment_keeps_a_given_domain_and_log_dir():
+    env = processes.ros_environment(base={'ROS_DOMAIN_ID': '7', 'ROS_LOG_DIR': '/tmp/x'})
+    assert env['ROS_DOMAIN_ID'] == '7' and env['ROS_LOG_DIR'] == '/tmp/x'
+    env = processes.ros_environment(3, base={'ROS_DOMAIN_ID': '7'}, log_dir='/tmp/y')
+    assert env['ROS_DOMAIN_ID'] == '3' and env['ROS_LOG_DIR'] == '/tmp/y'
+    assert env['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+
+
+def test_params_file_keeps_the_learner_state_next_to_it(tmp_path):
+    data = {'controller': {'ros__parameters': {'task.dwell': 0.01}}, 'other': {}}
+    path = processes.write_params_file(tmp_path / 'p.yaml', data, nodes=processes.NODE_NAMES,
+                                       overrides={'controller': {'mode': 'lockstep'}})
+    out = yaml.safe_load(path.read_text())
+    assert list(out) == list(processes.NODE_NAMES)
+    assert out['controller']['ros__parameters'] == {'task.dwell': 0.01, 'mode': 'lockstep'}
+    assert out['ilc_learner']['ros__parameters']['state_dir'] == str(tmp_path / 'p_learner_state')
+    with pytest.raises(ValueError):
+        processes.write_params_file(tmp_path / 'bad.yaml', data, validate=True,
+                                    overrides={'controller': {'task.dwell': -1.0}})
+
+
+def test_process_group_merges_output_and_reports_an_exit(tmp_path):
+    child = 'import sys; print("out"); print("err", file=sys.stderr)'
+    with processes.ProcessGroup(log_dir=tmp_path) as group:
+        proc = group.start([sys.executable, '-c', child], 'child', merge_output=True)
+        proc.popen.wait(timeout=20.0)
+        with pytest.raises(RuntimeError, match='child exited'):
+            group.check_running()
+    assert 'out' in proc.stdout and 'err' in proc.stdout
+    assert (tmp_path / 'child.log').exists()
 
 
 def test_launched_escalates_to_sigkill_and_keeps_logs():
