@@ -112,6 +112,17 @@ def _type_name(default):
     return 'double[]'
 
 
+def _read_only():
+    """Return the nodes' read-only parameters, from the source (no rclpy import)."""
+    path = ROOT / 'wirebonder_ff' / 'nodes' / 'parameters.py'
+    for node in ast.walk(ast.parse(path.read_text(encoding='utf-8'))):
+        if isinstance(node, ast.Assign) and \
+                any(getattr(t, 'id', '') == '_ALWAYS_READ_ONLY' for t in node.targets):
+            return ast.literal_eval(node.value)
+    raise AssertionError('nodes/parameters.py has no _ALWAYS_READ_ONLY table: tell '
+                         'test_docs.py where the read-only parameters are declared')
+
+
 @pytest.mark.parametrize('node', sorted(PARAMETERS))
 def test_every_parameter_is_in_the_contracts(node):
     rows = _table_rows(_section(CONTRACTS.read_text(encoding='utf-8'), node))
@@ -123,8 +134,11 @@ def test_every_parameter_is_in_the_contracts(node):
     for spec in PARAMETERS[node]:
         cells = rows[spec.name]
         assert len(cells) == 7, f'{node} {spec.name}: expected 7 columns, got {cells}'
-        _, kind, _, default, span, _, _ = cells
+        _, kind, _, default, span, read_only, _ = cells
         assert kind == _type_name(spec.default), f'{node} {spec.name}: type {kind}'
+        if node != 'reproduce':  # not a node: no read-only parameters
+            expected = 'yes' if spec.name in _read_only().get(node, ()) else 'no'
+            assert read_only == expected, f'{node} {spec.name}: read-only {read_only}'
         documented = _documented_default(default)
         assert _same(documented, spec.default), \
             f'{node} {spec.name}: documented default {default}, table {spec.default!r}'
