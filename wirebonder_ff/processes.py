@@ -85,27 +85,15 @@ def ros_environment(domain_id=None, base=None, log_dir=None, **extra):
     """
     Return the environment of a process that talks DDS: loopback, a domain of its own.
 
-    Parameters
-    ----------
-    domain_id : int, optional
-        ``ROS_DOMAIN_ID``; default the one ``base`` sets, else one reserved for this
-        process (:func:`wirebonder_ff.ros_domains.allocate_domain_id`).
-    base : mapping of str to str, optional
-        Environment to start from; default ``os.environ``.
-    log_dir : str or pathlib.Path, optional
-        ``ROS_LOG_DIR`` (rcl's log files); default the one ``base`` sets, else a
-        temporary directory of this process, removed when it exits (not ``~/.ros/log``).
-    **extra : str
-        Further variables (they win over everything else).
-
-    Returns
-    -------
-    dict of str to str
-        ``base`` with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``, ``ROS_DOMAIN_ID``,
-        ``AMENT_PREFIX_PATH`` starting with :data:`INSTALL_PREFIX` and ``sys.prefix``
-        (where the ROS wheels register their packages), ``ROS_LOG_DIR``,
-        ``PYTHONUNBUFFERED=1`` and uncoloured console logging; ``ROS_LOCALHOST_ONLY``
-        (deprecated) and ``ROS_STATIC_PEERS`` removed.
+    ``base`` (default ``os.environ``) with ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``,
+    ``ROS_DOMAIN_ID`` (``domain_id``, else the one ``base`` sets, else one reserved
+    for this process by :func:`wirebonder_ff.ros_domains.allocate_domain_id`),
+    ``AMENT_PREFIX_PATH`` starting with :data:`INSTALL_PREFIX` and ``sys.prefix``
+    (where the ROS wheels register their packages), ``ROS_LOG_DIR`` (``log_dir``,
+    else the one ``base`` sets, else a temporary directory of this process removed
+    at exit: never ``~/.ros/log``), ``PYTHONUNBUFFERED=1``, uncoloured console
+    logging and the ``extra`` variables; ``ROS_LOCALHOST_ONLY`` (deprecated) and
+    ``ROS_STATIC_PEERS`` are removed.
 
     """
     env = dict(os.environ if base is None else base)
@@ -169,17 +157,11 @@ def command(name, params_file=None, ros_args=(), fallback=False):
     """
     Return the command line of an executable, with ``--ros-args`` for the node executables.
 
-    Parameters
-    ----------
-    name : str
-        ``plant_simulator``, ``controller``, ``ilc_learner``, ``bringup``, ``reproduce``
-        or ``benchmarks``.
-    params_file : str or pathlib.Path, optional
-        Passed as ``--params-file``.
-    ros_args : sequence of str
-        Further ``--ros-args`` arguments (``-r __ns:=/x``, ``-p name:=value``).
-    fallback : bool
-        Without an install tree, run ``python -m <module>`` instead of failing.
+    ``name`` is a node executable, ``bringup``, ``reproduce`` or ``benchmarks``;
+    ``params_file`` is passed as ``--params-file``, ``ros_args`` as further
+    ``--ros-args`` arguments (``-r __ns:=/x``, ``-p name:=value``). With
+    ``fallback``, a missing install tree gives ``python -m <module>`` instead of
+    :class:`FileNotFoundError`.
 
     """
     try:
@@ -204,26 +186,12 @@ def write_params_file(path, config=DEFAULT_CONFIG, overrides=None, nodes=None, n
     next to ``path`` unless the configuration sets it: a file written here never
     lets a node read or write the state under ``~/.ros`` that other runs keep.
 
-    Parameters
-    ----------
-    path : str or pathlib.Path
-        File to write.
-    config : str, pathlib.Path or mapping
-        A configuration file or ``{node: {'ros__parameters': {...}}}``.
-    overrides : mapping, optional
-        ``{node: {name: value}}`` applied on top.
-    nodes : sequence of str, optional
-        Keep only these nodes (each gets an entry, empty if the configuration has none).
-    node_key : callable, optional
-        Maps a node name to the key written (e.g. ``/axis_x/controller``).
-    validate : bool
-        Refuse, with :class:`ValueError`, what the nodes would refuse
-        (:func:`wirebonder_ff.core.config.config_from_dict`).
-
-    Returns
-    -------
-    pathlib.Path
-        ``path``.
+    ``config`` is a configuration file or ``{node: {'ros__parameters': {...}}}``;
+    ``overrides`` (``{node: {name: value}}``) are applied on top; ``nodes`` keeps
+    only these nodes (each gets an entry); ``node_key`` maps a node name to the key
+    written (e.g. ``/axis_x/controller``); ``validate`` refuses, with
+    :class:`ValueError`, what the nodes would refuse
+    (:func:`wirebonder_ff.core.config.config_from_dict`). Returns ``path``.
 
     """
     import yaml
@@ -359,25 +327,14 @@ class ProcessGroup:
     """
     Processes started in sessions of their own, ended by their process group.
 
-    Parameters
-    ----------
-    env : mapping of str to str, optional
-        Environment of every process (normally from :func:`ros_environment`);
-        default ``os.environ``.
-    log_dir : str or pathlib.Path, optional
-        Where the output files go; default a temporary directory removed by
-        :meth:`close` (the output stays readable through the handles).
-    cwd : str or pathlib.Path, optional
-        Working directory; default :data:`REPO_ROOT`.
-    sigint_grace, sigterm_grace : float
-        Seconds the processes get to exit after SIGINT (rclpy's clean shutdown) and
-        after SIGTERM, before SIGKILL.
-
-    Notes
-    -----
-    :meth:`stop` (also on leaving a ``with`` block, by exception too) sends every
-    process still running SIGINT, then SIGTERM, then SIGKILL, each to its process
-    group, and finally SIGKILL to the groups for children a leader left behind.
+    Every process gets ``env`` (default ``os.environ``; normally from
+    :func:`ros_environment`) and ``cwd`` (default :data:`REPO_ROOT`); its output goes
+    to files in ``log_dir`` (default a temporary directory removed by :meth:`close`;
+    the output stays readable through the handles). :meth:`stop` (also on leaving a
+    ``with`` block, by exception too) sends every process still running SIGINT
+    (rclpy's clean shutdown), after ``sigint_grace`` seconds SIGTERM, after
+    ``sigterm_grace`` SIGKILL, each to its process group, and finally SIGKILL to
+    the groups for children a leader left behind.
 
     """
 
@@ -476,16 +433,9 @@ class RosSession:
     """
     This process's rclpy context on a private domain, from :func:`ros_context`.
 
-    Attributes
-    ----------
-    context : rclpy.context.Context
-        The initialised context; pass it to nodes and executors.
-    domain_id : int
-        Its ``ROS_DOMAIN_ID``.
-    env : dict of str to str
-        Environment for child processes on the same domain (:func:`ros_environment`).
-    nodes : list of rclpy.node.Node
-        Nodes made with :meth:`create_node`, destroyed with the session.
+    ``context`` (an initialised ``rclpy.context.Context``) is on ``domain_id``;
+    ``env`` is the environment of child processes on the same domain; ``nodes``
+    are the nodes of :meth:`create_node`, destroyed with the session.
 
     """
 
@@ -507,21 +457,9 @@ def ros_context(domain_id=None, log_dir=None):
     """
     Run rclpy in this process on a private domain, with a fresh context.
 
-    Parameters
-    ----------
-    domain_id : int, optional
-        Domain to use; default one reserved for the block (released afterwards).
-    log_dir : str or pathlib.Path, optional
-        ``ROS_LOG_DIR`` (see :func:`ros_environment`).
-
-    Yields
-    ------
-    RosSession
-        The context, its domain id and the matching child environment.
-
-    Notes
-    -----
-    While the block runs, ``os.environ`` holds the DDS variables of the domain
+    Yields a :class:`RosSession` on ``domain_id`` (default one reserved for the
+    block), with ``ROS_LOG_DIR`` ``log_dir`` (see :func:`ros_environment`). While
+    the block runs, ``os.environ`` holds the DDS variables of the domain
     (:func:`applied_environment`; rcl reads them at init). rclpy's signal handlers
     are not installed, so Ctrl-C reaches the caller as KeyboardInterrupt. Nodes of
     :meth:`RosSession.create_node` are destroyed before the context is shut down.
