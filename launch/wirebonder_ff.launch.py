@@ -1,4 +1,9 @@
-"""Launch the wirebonder_ff node set: plant_simulator, controller and ilc_learner."""
+"""
+Launch the wirebonder_ff node set: plant_simulator, controller and ilc_learner.
+
+The node list is :data:`wirebonder_ff.processes.NODE_NAMES`, the one the reproduce
+driver, the benchmarks and the tests start too.
+"""
 
 import os
 
@@ -7,6 +12,7 @@ from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
+from wirebonder_ff.processes import NODE_NAMES
 
 
 def generate_launch_description():
@@ -17,7 +23,7 @@ def generate_launch_description():
     namespace = LaunchConfiguration('namespace')
     nodes = [Node(package='wirebonder_ff', executable=name, name=name, namespace=namespace,
                   parameters=[params], output='screen')
-             for name in ('plant_simulator', 'controller', 'ilc_learner')]
+             for name in NODE_NAMES]
     return LaunchDescription([
         DeclareLaunchArgument('params_file', default_value=default_params,
                               description='parameters file (node: ros__parameters form)'),

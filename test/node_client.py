@@ -353,16 +353,16 @@ def parameter_msg(name, value, type_=None):
     value : object
         Python value (float, int, str, bool, list of float).
     type_ : rclpy.parameter.Parameter.Type, optional
-        Explicit type, e.g. ``DOUBLE_ARRAY`` for an empty list.
+        Explicit type, e.g. ``DOUBLE_ARRAY`` for an empty list; default the type
+        :func:`wirebonder_ff.nodes.parameters.parameter_message` gives the value.
 
     """
     from rclpy.parameter import Parameter
-    if isinstance(value, tuple):
-        value = list(value)
-    if type_ is None and isinstance(value, list) and value and \
-            all(isinstance(v, float) for v in value):
-        type_ = Parameter.Type.DOUBLE_ARRAY
-    return Parameter(name, type_, value).to_parameter_msg()
+    from wirebonder_ff.nodes.parameters import parameter_message
+    if type_ is None:
+        return parameter_message(name, value)
+    return Parameter(name, type_, list(value) if isinstance(value, tuple) else value) \
+        .to_parameter_msg()
 
 
 def _plain(value):

@@ -7,19 +7,17 @@ parameters: ``/ilc_learner/run_ilc``, ``fit_wiener``, ``run_ilc_bf``,
 ``/controller/start_trial``, the controller's and learner's parameter services,
 and ``trial/record``. It starts the three executables (from the colcon install
 tree when it exists, else ``python -m wirebonder_ff.nodes.<name>``) with the
-configuration as ``--params-file``, or attaches to a running node set.
+configuration as ``--params-file``, in a :class:`wirebonder_ff.processes.ProcessGroup`
+(ended by process group on :meth:`NodeSetDriver.close`), or attaches to a running
+node set.
 """
 
 import os
 from pathlib import Path
-import signal
-import subprocess
-import sys
 import tempfile
 import threading
 import time
 
-from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParametersAtomically
 import rclpy
 from rclpy.executors import MultiThreadedExecutor
@@ -29,41 +27,11 @@ import yaml
 
 from .nodes.controller_client import call_service, ControllerBackend
 from .nodes.messages import record_from_message, record_qos
-from .nodes.parameters import parameter_message as _parameter_msg
-from .ros_domains import allocate_domain_id
+from .nodes.parameters import parameter_message
+from .processes import (command, CONTROLLER, ILC_LEARNER, NODE_NAMES, ProcessGroup,
+                        ros_environment)
 
 __all__ = ['NodeSetDriver']
-
-NODES = ('plant_simulator', 'controller', 'ilc_learner')
-
-
-def _executable(name):
-    root = Path(__file__).resolve().parents[1]
-    exe = root / 'install' / 'wirebonder_ff' / 'lib' / 'wirebonder_ff' / name
-    if exe.exists():
-        return [str(exe)]
-    return [sys.executable, '-m', f'wirebonder_ff.nodes.{name}']
-
-
-def ros_environment(environ=None):
-    """
-    Return an environment that keeps DDS on loopback and on a domain of its own.
-
-    ``ROS_AUTOMATIC_DISCOVERY_RANGE`` is forced to LOCALHOST; a ``ROS_DOMAIN_ID``
-    already set is kept, else one is reserved for this process
-    (:mod:`wirebonder_ff.ros_domains`).
-    """
-    env = dict(os.environ if environ is None else environ)
-    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
-    if 'ROS_DOMAIN_ID' not in env:
-        env['ROS_DOMAIN_ID'] = str(allocate_domain_id())
-    prefix = sys.prefix
-    paths = [p for p in env.get('AMENT_PREFIX_PATH', '').split(os.pathsep) if p]
-    if prefix not in paths:
-        paths.append(prefix)
-    env['AMENT_PREFIX_PATH'] = os.pathsep.join(paths)
-    env['PYTHONUNBUFFERED'] = '1'
-    return env
 
 
 class NodeSetDriver:
@@ -87,12 +55,19 @@ class NodeSetDriver:
 
     def __init__(self, config_path, progress=print, attach=False, log_dir=None,
                  startup_timeout=30.0):
-        os.environ.update(ros_environment())
         self.progress = progress
-        self.processes = []
-        self._logs = []
+        self.processes = None
+        self.log_dir = None
         if not attach:
-            self._start(config_path, log_dir)
+            self.log_dir = Path(log_dir or tempfile.mkdtemp(prefix='wirebonder_ff_nodes_'))
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+        # rcl's log files of this process and of the nodes it starts go with the node logs
+        # (unless the caller chose a ROS_LOG_DIR)
+        keep = self.log_dir is None or os.environ.get('ROS_LOG_DIR')
+        env = ros_environment(log_dir=None if keep else self.log_dir / 'ros_log')
+        os.environ.update(env)
+        if not attach:
+            self._start(config_path, env)
         self._context = rclpy.Context()
         rclpy.init(context=self._context)
         self.node = rclpy.create_node('reproduce_driver', context=self._context)
@@ -101,14 +76,14 @@ class NodeSetDriver:
         self._spinner = threading.Thread(target=self._executor.spin, daemon=True)
         self._spinner.start()
         self._records = []
-        self.backend = ControllerBackend(self.node, 'controller', lambda: 120.0)
+        self.backend = ControllerBackend(self.node, CONTROLLER, lambda: 120.0)
         self._collect = False
         self.node.create_subscription(Float64MultiArray, 'trial/record', self._on_record,
                                       record_qos())
-        self._learner = {name: self.node.create_client(Trigger, f'ilc_learner/{name}')
+        self._learner = {name: self.node.create_client(Trigger, f'{ILC_LEARNER}/{name}')
                          for name in ('run_ilc', 'fit_wiener', 'run_ilc_bf', 'reset')}
         self._learner_params = self.node.create_client(
-            SetParametersAtomically, 'ilc_learner/set_parameters_atomically')
+            SetParametersAtomically, f'{ILC_LEARNER}/set_parameters_atomically')
         deadline = time.monotonic() + startup_timeout
         for client in list(self._learner.values()) + [self._learner_params]:
             if not client.wait_for_service(timeout_sec=max(deadline - time.monotonic(), 0.1)):
@@ -118,23 +93,16 @@ class NodeSetDriver:
         self.backend.refresh()
         self._call('reset')
 
-    def _start(self, config_path, log_dir):
-        log_dir = Path(log_dir or tempfile.mkdtemp(prefix='wirebonder_ff_nodes_'))
-        log_dir.mkdir(parents=True, exist_ok=True)
-        env = ros_environment()
-        env.setdefault('ROS_LOG_DIR', str(log_dir / 'ros_log'))  # rcl's log files, kept here
-        for name in NODES:
-            log = open(log_dir / f'{name}.log', 'w', encoding='utf-8')
-            self._logs.append(log)
-            cmd = _executable(name) + ['--ros-args', '--params-file', str(config_path)]
-            if name == 'ilc_learner':  # keep this run's learned state with its logs
-                cmd += ['-p', f'state_dir:={log_dir / "learner_state"}']
-            self.processes.append(subprocess.Popen(cmd, env=env, stdout=log,
-                                                   stderr=subprocess.STDOUT,
-                                                   start_new_session=True))
-        self.log_dir = log_dir
-        self.progress(f'started {", ".join(NODES)} (ROS_DOMAIN_ID {env["ROS_DOMAIN_ID"]}, '
-                      f'logs in {log_dir})')
+    def _start(self, config_path, env):
+        self.processes = ProcessGroup(env, self.log_dir)
+        for name in NODE_NAMES:
+            ros_args = []
+            if name == ILC_LEARNER:  # keep this run's learned state with its logs
+                ros_args = ['-p', f'state_dir:={self.log_dir / "learner_state"}']
+            self.processes.start(command(name, config_path, ros_args, fallback=True), name,
+                                 merge_output=True)
+        self.progress(f'started {", ".join(NODE_NAMES)} (ROS_DOMAIN_ID '
+                      f'{env["ROS_DOMAIN_ID"]}, logs in {self.log_dir})')
 
     def _log_hint(self):
         return f' (node logs in {self.log_dir})' if self.processes else ''
@@ -150,21 +118,15 @@ class NodeSetDriver:
         resp = call_service(self._learner[service], Trigger.Request(), timeout)
         info = yaml.safe_load(resp.message) if resp.message else {}
         if not resp.success:
-            raise RuntimeError(f'ilc_learner/{service} failed: {info.get("error", info)}')
+            raise RuntimeError(f'{ILC_LEARNER}/{service} failed: {info.get("error", info)}')
         return info
 
     def _set_learner(self, values):
-        params = []
-        for name, value in values.items():
-            if isinstance(value, int) and not isinstance(value, bool):
-                params.append(Parameter(name=name, value=ParameterValue(
-                    type=ParameterType.PARAMETER_INTEGER, integer_value=value)))
-            else:
-                params.append(_parameter_msg(name, value))
+        params = [parameter_message(name, value) for name, value in values.items()]
         req = SetParametersAtomically.Request(parameters=params)
         result = call_service(self._learner_params, req, 5.0).result
         if not result.successful:
-            raise RuntimeError(f'ilc_learner refused {sorted(values)}: {result.reason}')
+            raise RuntimeError(f'{ILC_LEARNER} refused {sorted(values)}: {result.reason}')
 
     # -- the driver protocol ----------------------------------------------------------
     def set_task(self, task):
@@ -212,15 +174,5 @@ class NodeSetDriver:
             self._context.try_shutdown()
         except Exception:  # noqa: B902 - best effort on the way out
             pass
-        for proc in self.processes:
-            if proc.poll() is None:
-                os.killpg(proc.pid, signal.SIGINT)
-        for proc in self.processes:
-            try:
-                proc.wait(timeout=5.0)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait(timeout=5.0)
-        for log in self._logs:
-            log.close()
-        self.processes = []
+        if self.processes is not None:
+            self.processes.stop()

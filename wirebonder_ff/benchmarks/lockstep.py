@@ -12,8 +12,8 @@ import time
 
 from .common import cpu_cores, DEFAULT_CONFIG, machine, progress, RosPhase
 from .pingpong import RawPingPong
-from ..processes import command, CONTROLLER, ILC_LEARNER, NODE_NAMES, PLANT_SIMULATOR
-from ..processes import write_params_file
+from ..processes import (command, CONTROLLER, ILC_LEARNER, NODE_NAMES, PLANT_SIMULATOR,
+                         write_params_file)
 
 __all__ = ['LockstepNodeSet', 'bench_lockstep']
 

@@ -14,8 +14,8 @@ import time
 
 from .common import cpu_cores, DEFAULT_CONFIG, machine, progress, RosPhase
 from .pingpong import raw_periodic, raw_round_trip
-from ..processes import command, CONTROLLER, ILC_LEARNER, NODE_NAMES, PLANT_SIMULATOR
-from ..processes import write_params_file
+from ..processes import (command, CONTROLLER, ILC_LEARNER, NODE_NAMES, PLANT_SIMULATOR,
+                         write_params_file)
 
 __all__ = ['TrialChain', 'bench_realtime']
 
