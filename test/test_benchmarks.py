@@ -13,39 +13,32 @@ discovery on loopback, and end them by process group.
 import json
 import math
 import os
-from pathlib import Path
-import signal
 import subprocess
 import sys
 
 import pytest
 from wirebonder_ff.benchmarks import main
+from wirebonder_ff.processes import executable, ProcessGroup
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
-EXECUTABLE = REPO_ROOT / 'install' / 'wirebonder_ff' / 'lib' / 'wirebonder_ff' / 'benchmarks'
+
+def _installed_benchmarks():
+    """Return the ``benchmarks`` executable of the install tree (what ros2 run starts)."""
+    try:
+        return executable('benchmarks')
+    except FileNotFoundError:
+        return None
 
 
 def _run(args, timeout, executable=None):
     """Run the benchmarks in a fresh process; return (progress lines, JSON result)."""
     cmd = [str(executable)] if executable else [sys.executable, '-m', 'wirebonder_ff.benchmarks']
     env = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE='LOCALHOST', PYTHONUNBUFFERED='1')
-    proc = subprocess.Popen(cmd + [str(a) for a in args], cwd=str(REPO_ROOT), env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            start_new_session=True)
-    try:
-        out, err = proc.communicate(timeout=timeout)
-    finally:
-        # Our own child's group, never by name: SIGINT first, so that the benchmark
-        # ends the node processes it started (they lead sessions of their own).
-        for sig, grace in ((signal.SIGINT, 20.0), (signal.SIGKILL, 5.0)):
-            if proc.poll() is not None:
-                break
-            os.killpg(proc.pid, sig)
-            try:
-                proc.wait(timeout=grace)
-            except subprocess.TimeoutExpired:
-                pass
-    assert proc.returncode == 0, f'{args} failed ({proc.returncode}):\n{out}\n{err}'
+    # Our own child's group, never by name: SIGINT first (with time to spare), so that
+    # the benchmark ends the node processes it started (they lead sessions of their own).
+    with ProcessGroup(env, sigint_grace=20.0) as group:
+        proc = group.start(cmd + [str(a) for a in args], 'benchmarks', stdout=subprocess.PIPE)
+        out, _ = proc.popen.communicate(timeout=timeout)
+    assert proc.returncode == 0, f'{args} failed ({proc.returncode}):\n{out}\n{proc.stderr}'
     lines = out.strip().splitlines()
     assert len(lines) >= 2, f'{args}: expected progress lines and a JSON line:\n{out}'
     result = json.loads(lines[-1])
@@ -72,8 +65,7 @@ def test_noilc_small_equals_lifted_solution():
 @pytest.mark.timeout(120)
 def test_fit_small_is_the_grid_optimum():
     args = ['fit', '--samples', 5000, '--grid', 40, '--zoom', 21]
-    exe = EXECUTABLE if os.access(EXECUTABLE, os.X_OK) else None  # what ros2 run starts
-    _, result = _run(args, 110, executable=exe)
+    _, result = _run(args, 110, executable=_installed_benchmarks())
     _check_keys(result, ('samples', 'seconds', 'cost', 'grid_cost_ratio', 'theta', 'phi'))
     assert result['samples'] == 5000
     assert result['cost'] > 0.0 and math.isfinite(result['cost'])
