@@ -11,9 +11,11 @@ import numpy as np
 
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback
-from wirebonder_ff.core.learning import FeedforwardLearner, SimulationBackend
+from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.plant import HammersteinPlant, PlantParameters
-from wirebonder_ff.core.simulation import run_trial, ServoController
+from wirebonder_ff.core.servo import ServoController
+from wirebonder_ff.core.simulated_backend import SimulationBackend
+from wirebonder_ff.core.trials import run_trial
 
 __all__ = ['small_config', 'noise_floor', 'TWO_MOVES', 'shared_learner', 'learning_case']
 

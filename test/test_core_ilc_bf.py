@@ -11,12 +11,15 @@ import pytest
 from fixtures import small_config
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback
+from wirebonder_ff.core.feedforward import FeedforwardSpec
 from wirebonder_ff.core.ilc_bf import BasisIlc, run_ilc_bf
-from wirebonder_ff.core.learning import FeedforwardLearner, LearningError, SimulationBackend
+from wirebonder_ff.core.learning import FeedforwardLearner, LearningError
 from wirebonder_ff.core.plant import HammersteinPlant
 from wirebonder_ff.core.reference import task_reference, TaskSpec
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
-from wirebonder_ff.core.simulation import ClosedLoop, FeedforwardSpec, ServoController
+from wirebonder_ff.core.servo import ServoController
+from wirebonder_ff.core.simulated_backend import SimulationBackend
+from wirebonder_ff.core.trials import ClosedLoop
 from wirebonder_ff.core.wiener import feedforward_basis, WienerFit
 from wirebonder_ff.oracles import lifted_sp
 

@@ -18,10 +18,11 @@ import pytest
 
 from fixtures import noise_floor, shared_learner, small_config, TWO_MOVES
 from wirebonder_ff.core.config import config_from_dict
-from wirebonder_ff.core.learning import FeedforwardLearner, SimulationBackend
+from wirebonder_ff.core.feedforward import FeedforwardSpec
+from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.noilc import _chunked_scan, noilc_update, NoilcSolution, NoilcSolver
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
-from wirebonder_ff.core.simulation import FeedforwardSpec
+from wirebonder_ff.core.simulated_backend import SimulationBackend
 from wirebonder_ff.oracles import dense_noilc, end_weights, lifted_sp, lq_tracking_loop, plain_scan
 
 N = 2000

@@ -9,11 +9,12 @@ import pytest
 
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback
+from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec
 from wirebonder_ff.core.plant import HammersteinPlant
 from wirebonder_ff.core.reference import task_reference, TaskSpec
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
-from wirebonder_ff.core.simulation import (ClosedLoop, compute_feedforward, FeedforwardSpec,
-                                           run_trial, ServoController, TrialRecord)
+from wirebonder_ff.core.servo import ServoController
+from wirebonder_ff.core.trials import ClosedLoop, run_trial, TrialRecord
 from wirebonder_ff.core.wiener import feedforward_basis, feedforward_operator
 
 CONFIG = config_from_dict({})

@@ -2,7 +2,7 @@
 The safe abort: what a trial beyond ``error_limit`` leaves behind (core closed loop).
 
 The core's closed loop runs the same per-sample code as the controller node in lockstep
-(:class:`~wirebonder_ff.core.simulation.ServoController`; the node-set trials equal the
+(:class:`~wirebonder_ff.core.servo.ServoController`; the node-set trials equal the
 core's, see test_nodes_lockstep.py). A feedforward pulse of u_max for 30 ms throws the
 stage off its reference: the trial aborts, its command stays within u_max and ramps to
 zero, and the controller then regulates where the stage is. In lockstep nothing runs
@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 from ros_harness import ros_context
 from wirebonder_ff.core.config import config_from_dict
-from wirebonder_ff.core.learning import SimulationBackend
-from wirebonder_ff.core.simulation import FeedforwardSpec
+from wirebonder_ff.core.feedforward import FeedforwardSpec
+from wirebonder_ff.core.simulated_backend import SimulationBackend
 
 
 def _aborted_backend():

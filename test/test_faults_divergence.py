@@ -29,9 +29,10 @@ import numpy as np
 import pytest
 from ros_harness import ros_context
 from wirebonder_ff.core.config import config_from_dict
-from wirebonder_ff.core.learning import FeedforwardLearner, LearningError, SimulationBackend
+from wirebonder_ff.core.feedforward import FeedforwardSpec
+from wirebonder_ff.core.learning import FeedforwardLearner, LearningError
 from wirebonder_ff.core.persistence import load_state
-from wirebonder_ff.core.simulation import FeedforwardSpec
+from wirebonder_ff.core.simulated_backend import SimulationBackend
 
 pytestmark = pytest.mark.slow
 
@@ -47,11 +48,9 @@ def _data(mass_factor, trials=10, error_limit=None):
 
 
 def _learner(config, guard=True):
-    v = config['ilc_learner']
-    return FeedforwardLearner(config.nominal_model, v['ilc.wf_relative'], v['ilc.we'],
-                              v['fit.grid_points'], v['ilc_bf.w_relative'],
-                              v['ilc.max_bad_fraction'],
-                              v['ilc.divergence_factor'] if guard else math.inf)
+    off = {} if guard else {'divergence_factor': math.inf}
+    return FeedforwardLearner.from_parameters(config['ilc_learner'],
+                                              config['controller']['servo_rate_hz'], **off)
 
 
 @functools.lru_cache(maxsize=None)

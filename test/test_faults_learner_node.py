@@ -19,8 +19,8 @@ import pytest
 from rclpy.parameter import Parameter
 from ros_harness import ros_context
 from wirebonder_ff.core.config import config_from_dict
-from wirebonder_ff.core.learning import SimulationBackend
 from wirebonder_ff.core.persistence import load_state, save_state
+from wirebonder_ff.core.simulated_backend import SimulationBackend
 from wirebonder_ff.nodes.ilc_learner import IlcLearnerNode
 
 pytestmark = [pytest.mark.ros]

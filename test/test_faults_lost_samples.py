@@ -31,7 +31,8 @@ import pytest
 from ros_harness import launched, ros_context
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import design_pid
-from wirebonder_ff.core.learning import FeedforwardLearner, SimulationBackend
+from wirebonder_ff.core.learning import FeedforwardLearner
+from wirebonder_ff.core.simulated_backend import SimulationBackend
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -162,10 +163,8 @@ def test_lockstep_heartbeat_recovers_lost_samples_and_commands(tmp_path):
 def expected_events(data, trials):
     """Rms errors and events of run_ilc by the offline core on the same configuration."""
     config = config_from_dict(data)
-    v = config['ilc_learner']
-    learner = FeedforwardLearner(config.nominal_model, v['ilc.wf_relative'], v['ilc.we'],
-                                 v['fit.grid_points'], v['ilc_bf.w_relative'],
-                                 v['ilc.max_bad_fraction'], v['ilc.divergence_factor'])
+    learner = FeedforwardLearner.from_parameters(config['ilc_learner'],
+                                                 config['controller']['servo_rate_hz'])
     rms = learner.run_ilc(SimulationBackend(config), trials)
     return rms, learner.events
 

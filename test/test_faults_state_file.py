@@ -22,8 +22,9 @@ from ros_harness import launched, ros_context
 from std_srvs.srv import Trigger
 from wirebonder_ff.core import persistence
 from wirebonder_ff.core.config import config_from_dict
-from wirebonder_ff.core.learning import FeedforwardLearner, SimulationBackend
+from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.persistence import load_state, move_aside, save_state, StateError
+from wirebonder_ff.core.simulated_backend import SimulationBackend
 import yaml
 
 STATE = 'learner_state.npz'

@@ -14,8 +14,8 @@ from node_client import assert_records_agree, config_dict, node_set, write_confi
 import pytest
 from ros_harness import ros_context
 from wirebonder_ff.core.config import config_from_dict, task_from
-from wirebonder_ff.core.learning import SimulationBackend
-from wirebonder_ff.core.simulation import FeedforwardSpec
+from wirebonder_ff.core.feedforward import FeedforwardSpec
+from wirebonder_ff.core.simulated_backend import SimulationBackend
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

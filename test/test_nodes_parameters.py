@@ -16,7 +16,7 @@ import pytest
 from rclpy.parameter import Parameter
 from ros_harness import launched, ros_context
 from wirebonder_ff.core.config import config_from_dict
-from wirebonder_ff.core.learning import SimulationBackend
+from wirebonder_ff.core.simulated_backend import SimulationBackend
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

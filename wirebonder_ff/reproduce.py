@@ -41,7 +41,7 @@ Driver protocol
     ``rms_error`` (per trial, m).
 ``trial(spec) -> TrialRecord``
     One trial of the current task with a
-    :class:`~wirebonder_ff.core.simulation.FeedforwardSpec`.
+    :class:`~wirebonder_ff.core.feedforward.FeedforwardSpec`.
 ``close()``
     Release the machine (processes, nodes).
 
@@ -69,10 +69,11 @@ import numpy as np
 
 from . import __version__
 from .core.config import Config, load_config
-from .core.learning import FeedforwardLearner, SimulationBackend
+from .core.feedforward import FeedforwardSpec
+from .core.learning import FeedforwardLearner
 from .core.reference import TaskSpec
 from .core.sensitivity import ProcessSensitivity
-from .core.simulation import FeedforwardSpec
+from .core.simulated_backend import SimulationBackend
 from .core.wiener import cost_landscape, feedforward_basis
 from .figures import FIGURES, make_figures
 
@@ -113,11 +114,9 @@ class OfflineDriver:
     mode = 'offline'
 
     def __init__(self, config, progress=None):
-        learner = config['ilc_learner']
         self.backend = SimulationBackend(config)
-        self.learner = FeedforwardLearner(config.nominal_model, learner['ilc.wf_relative'],
-                                          learner['ilc.we'], learner['fit.grid_points'],
-                                          learner['ilc_bf.w_relative'])
+        self.learner = FeedforwardLearner.from_parameters(
+            config['ilc_learner'], config['controller']['servo_rate_hz'])
         self._progress = progress or _silent
 
     def set_task(self, task):

@@ -14,13 +14,15 @@ from dataclasses import dataclass
 
 import yaml
 
-from .feedback import PidGains
+from .feedback import DiscreteFeedback, PidGains
+from .feedforward import FEEDFORWARD_MODES, FeedforwardSpec
 from .plant import PlantParameters
 from .reference import TaskSpec
-from .simulation import FEEDFORWARD_MODES, FeedforwardSpec, HomingSpec
+from .servo import HomingSpec, ServoController
 
 __all__ = ['ParameterSpec', 'PARAMETERS', 'check_value', 'node_defaults', 'Config',
-           'load_config', 'config_from_dict']
+           'load_config', 'config_from_dict', 'gains_from', 'homing_from', 'servo_from',
+           'nominal_model_from', 'task_from']
 
 
 @dataclass(frozen=True)
@@ -269,11 +271,8 @@ class Config:
     @property
     def nominal_model(self):
         """Return the learner's nominal linear model (rigid body, no saturation)."""
-        m = self.values['ilc_learner']
-        return PlantParameters(mass=m['model.mass'], motor_constant=m['model.motor_constant'],
-                               damping=m['model.damping'], i_max=math.inf,
-                               servo_rate_hz=self.values['controller']['servo_rate_hz'],
-                               noise_std=0.0, encoder_resolution=0.0)
+        return nominal_model_from(self.values['ilc_learner'],
+                                  self.values['controller']['servo_rate_hz'])
 
     @property
     def gains(self):
@@ -304,6 +303,55 @@ def homing_from(values, sample_time):
     return HomingSpec(sample_time=sample_time, threshold=values['homing.threshold'],
                       acceleration=values['homing.acceleration'],
                       settle=values['homing.settle'])
+
+
+def servo_from(values, sample_time):
+    """
+    Return the ServoController of a controller parameter dict.
+
+    Parameters
+    ----------
+    values : dict
+        Controller parameters (``feedback.*``, ``u_max``, ``error_limit``,
+        ``homing.*``).
+    sample_time : float
+        Ts [s].
+
+    Returns
+    -------
+    wirebonder_ff.core.servo.ServoController
+        PID feedback (:func:`gains_from`), limits and homing (:func:`homing_from`).
+
+    """
+    feedback = DiscreteFeedback.from_gains(gains_from(values), sample_time)
+    return ServoController(feedback, values['u_max'], values['error_limit'],
+                           homing=homing_from(values, sample_time))
+
+
+def nominal_model_from(values, servo_rate_hz=None):
+    """
+    Return the learner's nominal linear model from an ilc_learner parameter dict.
+
+    Parameters
+    ----------
+    values : dict
+        Learner parameters (``model.mass`` [kg], ``model.motor_constant`` [N/A],
+        ``model.damping`` [N s/m]).
+    servo_rate_hz : float, optional
+        Sample rate of the model [Hz]; default that of PlantParameters (the
+        learner replaces it by the controller's rate where it matters).
+
+    Returns
+    -------
+    wirebonder_ff.core.plant.PlantParameters
+        Rigid body, no saturation, no noise.
+
+    """
+    rate = {} if servo_rate_hz is None else {'servo_rate_hz': servo_rate_hz}
+    return PlantParameters(mass=values['model.mass'],
+                           motor_constant=values['model.motor_constant'],
+                           damping=values['model.damping'], i_max=math.inf, noise_std=0.0,
+                           encoder_resolution=0.0, **rate)
 
 
 def task_from(values, prefix='task.'):

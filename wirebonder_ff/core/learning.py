@@ -6,68 +6,60 @@ fitted parameters, the trial history) and runs NOILC, the control-relevant fit
 and ILC-BF against a *trial backend*: any object with
 
 - ``sample_time`` [s] and ``gains`` (PidGains of the controller),
-- ``run(spec)`` returning a :class:`~wirebonder_ff.core.simulation.TrialRecord`
+- ``settle_samples`` (the task's final rest, where NOILC keeps f at zero),
+- ``run(spec)`` returning a :class:`~wirebonder_ff.core.trials.TrialRecord`
   of one trial of the backend's current task with feedforward ``spec``.
 
-The offline core uses :class:`SimulationBackend`; the ``ilc_learner`` node uses
-a backend that runs trials through the controller's services and topics.
+The offline core uses :class:`~wirebonder_ff.core.simulated_backend.SimulationBackend`;
+the ``ilc_learner`` node uses a backend that runs trials through the controller's
+services and topics. Both build the learner from the ``ilc_learner`` parameter
+table with :meth:`FeedforwardLearner.from_parameters`.
 """
 
-from dataclasses import replace
+from dataclasses import dataclass, field, replace
 import math
 
 import numpy as np
 
+from .config import nominal_model_from
+from .feedforward import FeedforwardSpec
 from .ilc_bf import IlcBfResult, run_ilc_bf
 from .noilc import NoilcSolver
-from .plant import HammersteinPlant
-from .reference import task_reference
 from .sensitivity import ProcessSensitivity
-from .config import homing_from
-from .simulation import ClosedLoop, FeedforwardSpec, ServoController
-from .feedback import DiscreteFeedback
 from .wiener import fit_linear, fit_wiener, WienerFit
 
-__all__ = ['LearningError', 'FeedforwardLearner', 'SimulationBackend']
+__all__ = ['LearningError', 'FeedforwardLearner']
+
+# Constructor argument -> ilc_learner parameter (wirebonder_ff.core.config.PARAMETERS).
+_PARAMETERS = {'wf_relative': 'ilc.wf_relative', 'we': 'ilc.we',
+               'grid_points': 'fit.grid_points', 'ilc_bf_w_relative': 'ilc_bf.w_relative',
+               'max_bad_fraction': 'ilc.max_bad_fraction',
+               'divergence_factor': 'ilc.divergence_factor'}
 
 
 class LearningError(RuntimeError):
     """A learning step cannot run in the current state (the message says why)."""
 
 
-class SimulationBackend:
-    """
-    Trials run by the core simulation (plant and controller in one process).
+@dataclass
+class _NoilcRun:
+    """The state of one :meth:`FeedforwardLearner.run_ilc` call."""
 
-    Parameters
-    ----------
-    config : wirebonder_ff.core.config.Config
-        Plant, controller and task.
+    sp: ProcessSensitivity
+    solver: NoilcSolver
+    f: object  # the f of the next trial [A]; None: no feedforward
+    prior: list  # rms history before this call [m]
+    keep: bool
+    progress: object
+    rms: list = field(default_factory=list)
+    best_rms: float = math.inf
+    best_f: object = None
+    rollbacks: int = 0
+    skipped: int = 0
 
-    """
-
-    def __init__(self, config):
-        self.config = config
-        self.sample_time = config.plant.sample_time
-        self.gains = config.gains
-        c = config['controller']
-        feedback = DiscreteFeedback.from_gains(self.gains, self.sample_time)
-        controller = ServoController(feedback, c['u_max'], c['error_limit'],
-                                     homing=homing_from(c, self.sample_time))
-        self.loop = ClosedLoop(HammersteinPlant(config.plant), controller, self.sample_time)
-        self.set_task(config.task)
-
-    def set_task(self, task):
-        """Select the task of the next trials."""
-        self.task = task
-        self.reference = task_reference(task, self.sample_time)
-        self.settle_samples = task.settle_samples(self.sample_time)
-
-    def run(self, spec):
-        """Run one trial of the current task with feedforward ``spec``."""
-        rec = self.loop.run(self.reference, spec)
-        rec.meta['task_id'] = self.task.task_id
-        return rec
+    def report(self, j, rec):
+        if self.progress is not None:
+            self.progress(j, rec)
 
 
 class FeedforwardLearner:
@@ -93,7 +85,7 @@ class FeedforwardLearner:
 
     """
 
-    def __init__(self, nominal_model, wf_relative=1e-6, we=1.0, grid_points=24,
+    def __init__(self, nominal_model, *, wf_relative=1e-6, we=1.0, grid_points=24,
                  ilc_bf_w_relative=1e-8, max_bad_fraction=0.01, divergence_factor=2.0,
                  max_rollbacks=3):
         self.nominal_model = nominal_model
@@ -107,6 +99,51 @@ class FeedforwardLearner:
         self.ilc_bf_w_relative = ilc_bf_w_relative
         self._models = {}
         self.reset()
+
+    @staticmethod
+    def settings(values, servo_rate_hz=None):
+        """
+        Return the constructor arguments from an ``ilc_learner`` parameter dict.
+
+        Parameters
+        ----------
+        values : dict
+            ``{name: value}`` of the ``ilc_learner`` table (``model.*``, ``ilc.*``,
+            ``fit.grid_points``, ``ilc_bf.w_relative``; other entries are ignored).
+        servo_rate_hz : float, optional
+            Sample rate of the nominal model [Hz]
+            (:func:`~wirebonder_ff.core.config.nominal_model_from`).
+
+        Returns
+        -------
+        dict
+            ``nominal_model``, ``wf_relative``, ``we``, ``grid_points``,
+            ``ilc_bf_w_relative``, ``max_bad_fraction``, ``divergence_factor``.
+
+        """
+        out = {'nominal_model': nominal_model_from(values, servo_rate_hz)}
+        out.update({arg: values[name] for arg, name in _PARAMETERS.items()})
+        return out
+
+    @classmethod
+    def from_parameters(cls, values, servo_rate_hz=None, **overrides):
+        """
+        Build a learner from an ``ilc_learner`` parameter dict (see :meth:`settings`).
+
+        ``overrides`` replace single constructor arguments (e.g.
+        ``divergence_factor=math.inf`` turns the divergence guard off).
+        """
+        return cls(**{**cls.settings(values, servo_rate_hz), **overrides})
+
+    def apply_parameters(self, values, servo_rate_hz=None):
+        """
+        Take new ``ilc_learner`` parameters, keeping what has been learned.
+
+        The cached models (SP_hat, the NOILC solver) are rebuilt when next used.
+        """
+        for arg, value in self.settings(values, servo_rate_hz).items():
+            setattr(self, arg, value)
+        self._models = {}
 
     def reset(self):
         """Forget every learned signal and parameter."""
@@ -221,81 +258,91 @@ class FeedforwardLearner:
 
         """
         sp, solver = self.model(backend.sample_time, backend.gains, backend.settle_samples)
-        f = self.next_feedforward if keep else None
-        prior = list(self.noilc_rms) if keep else []
-        rms, self.events = [], []
-        best = (math.inf, None)
-        rollbacks = skipped = 0
-
-        def roll_back(j, why):
-            nonlocal rollbacks, solver, f
-            rollbacks += 1
-            self.feedforward = best[1]
-            self.next_feedforward = f = best[1]
-            if rollbacks > self.max_rollbacks:
-                raise LearningError(
-                    f'NOILC diverges ({why} after {rollbacks - 1} rollbacks); kept the best '
-                    f'f (rms {best[0]:.3g} m); check the nominal model or raise '
-                    'ilc.wf_relative')
-            wf = solver.wf_relative * 10.0
-            self.events.append(f'trial {j + 1}: {why}: rolled back to the best f, '
-                               f'wf_relative raised to {wf:.3g}')
-            solver = NoilcSolver(sp, wf, self.we, end_samples=solver.end_samples,
-                                 ramp_samples=solver.ramp_samples)
-
+        run = _NoilcRun(sp=sp, solver=solver, f=self.next_feedforward if keep else None,
+                        prior=list(self.noilc_rms) if keep else [], keep=keep,
+                        progress=progress)
+        self.events = []
         for j in range(int(trials)):
-            spec = FeedforwardSpec('none') if f is None else \
-                FeedforwardSpec('ilc', signal=tuple(f))
-            rec = backend.run(spec)
-            if rec.meta.get('aborted') and best[1] is not None and \
-                    'error_limit' in rec.meta.get('abort_reason', 'error_limit'):
-                rms.append(rec.rms_error if rec.r.size else math.inf)
-                self.noilc_rms = prior + rms
-                if progress is not None:
-                    progress(j, rec)
-                roll_back(j, 'trial aborted at the error limit')
-                continue
-            self._check_record(rec)
-            if self.task_id is not None and self.task_id != rec.meta.get('task_id') \
-                    and (keep or j > 0):
-                raise LearningError('the task changed during NOILC')
-            rms.append(rec.rms_error)
-            self.noilc_rms = prior + rms
-            bad = (rec.meta.get('rejected', 0) + rec.meta.get('lost', 0)
-                   + rec.meta.get('late', 0)) / rec.r.size
-            if bad > self.max_bad_fraction:
-                skipped += 1
-                self.events.append(f'trial {j + 1}: {100 * bad:.2g} % rejected, lost or late '
-                                   'samples; not learned from')
-                if progress is not None:
-                    progress(j, rec)
-                if skipped >= 3:
-                    raise LearningError(f'{skipped} consecutive trials with more than '
-                                        f'{100 * self.max_bad_fraction:g} % bad samples')
-                continue
-            skipped = 0
-            self.reference = rec.r.copy()
-            self.task_id = rec.meta.get('task_id')
-            self.feedforward = rec.f.copy()
-            if rec.rms_error < best[0]:
-                best = (rec.rms_error, rec.f.copy())
-            elif rec.rms_error > self.divergence_factor * best[0]:
-                if progress is not None:
-                    progress(j, rec)
-                roll_back(j, f'rms {rec.rms_error:.3g} m > {self.divergence_factor:g} x best '
-                             f'{best[0]:.3g} m')
-                continue
-            f = solver.update(rec.e, rec.f).f
-            self.next_feedforward = f
-            if progress is not None:  # after the update: a saved state includes it
-                progress(j, rec)
-        if best[1] is not None and rms and rms[-1] > 1.1 * best[0] and \
-                math.isfinite(self.divergence_factor):  # the guard is on
-            self.feedforward = best[1]  # what is fitted: the f of the best trial
-            self.events.append(f'kept the f of the best trial (rms {best[0]:.3g} m) as '
+            self._noilc_trial(backend, run, j)
+        self._keep_best(run)
+        return run.rms
+
+    def _noilc_trial(self, backend, run, j):
+        """Run NOILC trial ``j`` and learn from it (or roll back, or skip it)."""
+        spec = FeedforwardSpec('none') if run.f is None else \
+            FeedforwardSpec('ilc', signal=tuple(run.f))
+        rec = backend.run(spec)
+        if rec.meta.get('aborted') and run.best_f is not None and \
+                'error_limit' in rec.meta.get('abort_reason', 'error_limit'):
+            self._record_rms(run, rec.rms_error if rec.r.size else math.inf)
+            run.report(j, rec)
+            self._roll_back(run, j, 'trial aborted at the error limit')
+            return
+        self._check_record(rec)
+        if self.task_id is not None and self.task_id != rec.meta.get('task_id') \
+                and (run.keep or j > 0):
+            raise LearningError('the task changed during NOILC')
+        self._record_rms(run, rec.rms_error)
+        if self._skip_bad_trial(run, j, rec):
+            return
+        self.reference = rec.r.copy()
+        self.task_id = rec.meta.get('task_id')
+        self.feedforward = rec.f.copy()
+        if rec.rms_error < run.best_rms:
+            run.best_rms, run.best_f = rec.rms_error, rec.f.copy()
+        elif rec.rms_error > self.divergence_factor * run.best_rms:
+            run.report(j, rec)
+            self._roll_back(run, j, f'rms {rec.rms_error:.3g} m > {self.divergence_factor:g} x '
+                                    f'best {run.best_rms:.3g} m')
+            return
+        run.f = run.solver.update(rec.e, rec.f).f
+        self.next_feedforward = run.f
+        run.report(j, rec)  # after the update: a saved state includes it
+
+    def _record_rms(self, run, rms):
+        run.rms.append(rms)
+        self.noilc_rms = run.prior + run.rms
+
+    def _skip_bad_trial(self, run, j, rec):
+        """Tell whether trial ``j`` has too many bad samples to learn from (3 in a row stop)."""
+        bad = (rec.meta.get('rejected', 0) + rec.meta.get('lost', 0)
+               + rec.meta.get('late', 0)) / rec.r.size
+        if bad <= self.max_bad_fraction:
+            run.skipped = 0
+            return False
+        run.skipped += 1
+        self.events.append(f'trial {j + 1}: {100 * bad:.2g} % rejected, lost or late '
+                           'samples; not learned from')
+        run.report(j, rec)
+        if run.skipped >= 3:
+            raise LearningError(f'{run.skipped} consecutive trials with more than '
+                                f'{100 * self.max_bad_fraction:g} % bad samples')
+        return True
+
+    def _roll_back(self, run, j, why):
+        """Go back to the best f and raise wf_relative tenfold; stop after max_rollbacks."""
+        run.rollbacks += 1
+        self.feedforward = run.best_f
+        self.next_feedforward = run.f = run.best_f
+        if run.rollbacks > self.max_rollbacks:
+            raise LearningError(
+                f'NOILC diverges ({why} after {run.rollbacks - 1} rollbacks); kept the best '
+                f'f (rms {run.best_rms:.3g} m); check the nominal model or raise '
+                'ilc.wf_relative')
+        wf = run.solver.wf_relative * 10.0
+        self.events.append(f'trial {j + 1}: {why}: rolled back to the best f, '
+                           f'wf_relative raised to {wf:.3g}')
+        run.solver = NoilcSolver(run.sp, wf, self.we, end_samples=run.solver.end_samples,
+                                 ramp_samples=run.solver.ramp_samples)
+
+    def _keep_best(self, run):
+        """With the guard on, keep the best trial's f as the result if the last was worse."""
+        if run.best_f is not None and run.rms and run.rms[-1] > 1.1 * run.best_rms and \
+                math.isfinite(self.divergence_factor):
+            self.feedforward = run.best_f  # what is fitted: the f of the best trial
+            self.events.append(f'kept the f of the best trial (rms {run.best_rms:.3g} m) as '
                                'the NOILC result; the last trial had '
-                               f'{rms[-1]:.3g} m')
-        return rms
+                               f'{run.rms[-1]:.3g} m')
 
     def _check_record(self, rec):
         if rec.meta.get('aborted'):

@@ -1,7 +1,7 @@
 """
 controller: feedback plus feedforward at the servo rate; runs trials of the task.
 
-Wraps :class:`wirebonder_ff.core.simulation.ServoController`. For every
+Wraps :class:`wirebonder_ff.core.servo.ServoController`. For every
 ``encoder`` sample it publishes the ``current_command`` stamped with the sample's
 t_k. Between trials it regulates at the last reference value (in ``lockstep`` it
 does not answer between trials, so simulated time stands still and a trial
@@ -32,11 +32,10 @@ from .executors import realtime_scheduling, run_node, take
 from .messages import (publish_status, record_message, record_qos, servo_qos, stamp_to_ns,
                        yaml_reply)
 from .parameters import check_overrides, declare_from_table, ParameterGuard
-from ..core.config import gains_from, homing_from, task_from
-from ..core.feedback import DiscreteFeedback
+from ..core.config import gains_from, servo_from, task_from
+from ..core.feedforward import compute_feedforward, FeedforwardSpec
 from ..core.loop_statistics import LoopStatistics
 from ..core.reference import task_reference
-from ..core.simulation import compute_feedforward, FeedforwardSpec, ServoController
 from ..processes import CONTROLLER
 
 __all__ = ['ControllerNode', 'trial_inputs', 'main']
@@ -147,19 +146,10 @@ class ControllerNode(Node):
                                f'u_max {self.values["u_max"]:g} A, {self.scheduling}')
 
     def _build_servo(self):
-        v = self.values
-        feedback = DiscreteFeedback.from_gains(gains_from(v), self.sample_time)
-        servo = ServoController(feedback, v['u_max'], v['error_limit'],
-                                homing=homing_from(v, self.sample_time))
+        servo = servo_from(self.values, self.sample_time)
         old = getattr(self, 'servo', None)
         if old is not None:  # keep the loop state across a reconfiguration
-            servo.hold_position = old.hold_position
-            servo.last_command = old.last_command
-            servo.last_measurement = old.last_measurement
-            servo.previous_measurement = old.previous_measurement
-            servo.rejected_total = old.rejected_total
-            if len(old.feedback.state) == len(feedback.state):
-                feedback.state = old.feedback.state
+            servo.continue_from(old)
         return servo
 
     def _on_applied(self, changed):
@@ -275,10 +265,8 @@ class ControllerNode(Node):
         self.last_answered = t_ns
 
     def _monitor_sample(self, k):
-        r_k = self.servo._r[k]
-        e_k = self.servo._record[2, k] if self.servo._record is not None else 0.0
         for pub, msg, value in zip(self.monitor_pubs, self._monitor,
-                                   (r_k, float(e_k), self.servo._f[k])):
+                                   self.servo.trial_sample(k)):
             msg.data = value
             pub.publish(msg)
 

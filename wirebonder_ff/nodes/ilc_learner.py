@@ -44,7 +44,6 @@ from .messages import publish_status, yaml_reply
 from .parameters import check_overrides, declare_from_table, ParameterGuard
 from ..core.learning import FeedforwardLearner, LearningError
 from ..core.persistence import clear_state, load_state, move_aside, save_state, StateError
-from ..core.plant import PlantParameters
 from ..processes import ILC_LEARNER
 
 __all__ = ['IlcLearnerNode', 'main']
@@ -58,10 +57,7 @@ class IlcLearnerNode(Node):
         self.values = declare_from_table(self, 'ilc_learner')
         check_overrides(self, 'ilc_learner')
         ParameterGuard(self, 'ilc_learner', self.values, applied=self._on_applied)
-        v = self.values
-        self.learner = FeedforwardLearner(self._nominal(), v['ilc.wf_relative'], v['ilc.we'],
-                                          v['fit.grid_points'], v['ilc_bf.w_relative'],
-                                          v['ilc.max_bad_fraction'], v['ilc.divergence_factor'])
+        self.learner = FeedforwardLearner.from_parameters(self.values)
         self.backend = ControllerBackend(self, self.values['controller_name'],
                                          lambda: self.values['trial_timeout'])
         self._busy = threading.Lock()
@@ -113,21 +109,8 @@ class IlcLearnerNode(Node):
             self.last_error = f'cannot save the learned state to {self.state_file}: {err}'
             self.get_logger().error(self.last_error)
 
-    def _nominal(self):
-        v = self.values
-        return PlantParameters(mass=v['model.mass'], motor_constant=v['model.motor_constant'],
-                               damping=v['model.damping'], i_max=math.inf, noise_std=0.0,
-                               encoder_resolution=0.0)
-
     def _on_applied(self, changed):
-        v = self.values
-        lr = self.learner
-        lr.nominal_model = self._nominal()
-        lr.wf_relative, lr.we = v['ilc.wf_relative'], v['ilc.we']
-        lr.grid_points, lr.ilc_bf_w_relative = v['fit.grid_points'], v['ilc_bf.w_relative']
-        lr.max_bad_fraction = v['ilc.max_bad_fraction']
-        lr.divergence_factor = v['ilc.divergence_factor']
-        lr._models = {}
+        self.learner.apply_parameters(self.values)
 
     def _guarded(self, service, handler):
         def call(request, response):

@@ -16,7 +16,7 @@ from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityP
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension
 import yaml
 
-from ..core.simulation import TrialRecord
+from ..core.trials import TrialRecord
 
 __all__ = ['servo_qos', 'record_qos', 'stamp_to_ns', 'ns_to_stamp', 'record_message',
            'record_from_message', 'yaml_reply', 'publish_status']
@@ -60,7 +60,7 @@ def record_message(record):
 
     Parameters
     ----------
-    record : wirebonder_ff.core.simulation.TrialRecord
+    record : wirebonder_ff.core.trials.TrialRecord
         The trial.
 
     Returns
@@ -85,7 +85,7 @@ def record_from_message(msg):
 
     Returns
     -------
-    wirebonder_ff.core.simulation.TrialRecord
+    wirebonder_ff.core.trials.TrialRecord
         The trial.
 
     Raises
