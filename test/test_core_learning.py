@@ -1,7 +1,7 @@
 """
 The learner built from the ilc_learner parameter table, offline as in the node.
 
-``reproduce --offline`` (:class:`wirebonder_ff.reproduce.OfflineDriver`) once
+``reproduce --offline`` (:class:`wirebonder_ff.offline_driver.OfflineDriver`) once
 built its learner from four of the table's parameters and silently ran with the
 defaults of ``ilc.max_bad_fraction`` and ``ilc.divergence_factor``. The learner
 is now built by :meth:`FeedforwardLearner.from_parameters` in the driver and in
@@ -16,7 +16,7 @@ import pytest
 from fixtures import small_config
 from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.trials import TrialRecord
-from wirebonder_ff.reproduce import OfflineDriver
+from wirebonder_ff.offline_driver import OfflineDriver
 
 SHORT_TASK = {'task.distances': [0.01], 'task.accelerations': [50.0], 'task.dwell': 0.01,
               'task.lead': 0.01, 'task.settle': 0.02}

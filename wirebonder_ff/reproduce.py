@@ -1,5 +1,5 @@
 """
-The paper's experiment end to end (paper section 4, DESIGN sections 1 and 4).
+The paper's experiment end to end (paper section 4; docs/method.md, Evaluation).
 
 ``python -m wirebonder_ff.reproduce --config FILE --output DIR [--offline] [--quiet]``
 
@@ -16,8 +16,9 @@ Steps of :func:`run_experiment`:
    Wiener (phi fixed), and the spread of theta2 across references (paper Fig. 7);
 6. extrapolation: one trial per unseen reference with each fitted feedforward.
 
-It writes ``results.json``, ``signals.npz`` (the Fig. 4 signals), the four
-figures of :mod:`wirebonder_ff.figures` and ``report.md`` to the output directory.
+It writes ``results.json``, ``signals.npz`` (the Fig. 4 signals) and ``report.md``
+(:mod:`wirebonder_ff.report`) and the four figures of :mod:`wirebonder_ff.figures`
+to the output directory.
 
 Driver protocol
 ---------------
@@ -45,11 +46,12 @@ Driver protocol
 ``close()``
     Release the machine (processes, nodes).
 
-:class:`OfflineDriver` runs the core simulation in this process (``--offline``);
-``wirebonder_ff.node_driver.NodeSetDriver`` drives the node set through its
-services and topics. Everything else :func:`run_experiment` computes needs no
-trial: ``SP_hat`` from the nominal model, the cost landscape, and the noise
-floor, which is a property of the simulated machine and always computed by the
+:class:`~wirebonder_ff.offline_driver.OfflineDriver` runs the core simulation in
+this process (``--offline``); ``wirebonder_ff.node_driver.NodeSetDriver`` drives
+the node set through its services and topics. Everything else
+:func:`run_experiment` computes needs no trial: ``SP_hat`` from the nominal
+model, the cost landscape, and the noise floor, which is a property of the
+simulated machine and always computed by the
 core (:func:`noise_floor_rms`).
 
 Exit codes of :func:`main`: 0 when the experiment ran (targets met or not),
@@ -59,7 +61,6 @@ bad configuration.
 
 import argparse
 from collections import namedtuple
-import json
 import math
 from pathlib import Path
 import sys
@@ -70,15 +71,15 @@ import numpy as np
 from . import __version__
 from .core.config import Config, load_config
 from .core.feedforward import FeedforwardSpec
-from .core.learning import FeedforwardLearner
 from .core.reference import TaskSpec
 from .core.sensitivity import ProcessSensitivity
 from .core.simulated_backend import SimulationBackend
 from .core.wiener import cost_landscape, feedforward_basis
-from .figures import FIGURES, make_figures
+from .figures import make_figures
+from .offline_driver import OfflineDriver
+from .report import target_rows, targets_table, write_report, write_results
 
-__all__ = ['OfflineDriver', 'noise_floor_rms', 'run_experiment', 'target_rows',
-           'write_results', 'write_report', 'main']
+__all__ = ['noise_floor_rms', 'run_experiment', 'main']
 
 #: NOILC target: rms error within FLOOR_TRIALS updates <= FLOOR_FACTOR x noise floor.
 FLOOR_FACTOR = 1.5
@@ -96,68 +97,6 @@ def _silent(*_args, **_kwargs):
 
 class DriverUnavailable(RuntimeError):
     """The requested driver cannot be created (the message says why)."""
-
-
-class OfflineDriver:
-    """
-    The driver protocol on the core simulation, in this process.
-
-    Parameters
-    ----------
-    config : wirebonder_ff.core.config.Config
-        Plant, controller, task and learner parameters.
-    progress : callable, optional
-        ``progress(message)`` after every trial.
-
-    """
-
-    mode = 'offline'
-
-    def __init__(self, config, progress=None):
-        self.backend = SimulationBackend(config)
-        self.learner = FeedforwardLearner.from_parameters(
-            config['ilc_learner'], config['controller']['servo_rate_hz'])
-        self._progress = progress or _silent
-
-    def set_task(self, task):
-        """Select the task of the next trials."""
-        self.backend.set_task(task)
-
-    def noilc(self, trials):
-        """Run NOILC trials on the current task (see the module docstring)."""
-        records = []
-
-        def on_trial(j, rec):
-            records.append(rec)
-            self._progress(f'  NOILC trial {j + 1}/{trials}: rms error {rec.rms_error:.3e} m')
-
-        rms = self.learner.run_ilc(self.backend, trials, progress=on_trial)
-        return {'rms_error': [float(v) for v in rms], 'records': records,
-                'feedforward': self.learner.feedforward.copy(),
-                'reference': self.learner.reference.copy()}
-
-    def fit(self):
-        """Fit the Wiener and the linear feedforward on the last NOILC result."""
-        wiener = self.learner.fit(self.backend.sample_time, self.backend.gains)
-        return {name: {**fit.as_dict(), 'grid': fit.grid}
-                for name, fit in (('wiener', wiener), ('linear', self.learner.linear))}
-
-    def ilc_bf(self, mode, trials):
-        """Relearn theta with ILC-BF on the current task (see the module docstring)."""
-        def on_trial(j, theta, rec):
-            self._progress(f'  ILC-BF {mode} trial {j + 1}/{trials}: theta2 {theta[1]:.6g} '
-                           f'A s^2/m, rms error {rec.rms_error:.3e} m')
-
-        result = self.learner.run_ilc_bf(self.backend, trials, mode, progress=on_trial)
-        return {'theta': [float(v) for v in result.theta], 'thetas': result.thetas,
-                'rms_error': [float(v) for v in result.rms_error]}
-
-    def trial(self, spec):
-        """Run one trial of the current task with feedforward ``spec``."""
-        return self.backend.run(spec)
-
-    def close(self):
-        """Release nothing: the simulation lives in this process."""
 
 
 def noise_floor_rms(config, samples):
@@ -359,7 +298,7 @@ def _extrapolation(config, driver, fits):
 
 _Target = namedtuple('_Target', 'name what target value check kind')
 
-#: DESIGN section 5; ``value`` is None for those measured elsewhere.
+#: The targets of docs/method.md; ``value`` is None for those measured elsewhere.
 TARGETS = (
     _Target('noilc_floor', f'NOILC: best rms after <= {FLOOR_TRIALS} updates / noise floor',
             f'<= {FLOOR_FACTOR}', lambda r: r['noilc']['floor_ratio_after_10'],
@@ -412,7 +351,7 @@ def run_experiment(config, driver, progress=print, config_path=None):
     Returns
     -------
     dict
-        The results (the keys of DESIGN section 4 and more); ``signals`` holds the
+        The results (the keys of docs/contracts.md, results.json, and more); ``signals`` holds the
         numpy arrays of Fig. 4 and is not meant for ``results.json``.
 
     """
@@ -445,160 +384,6 @@ def run_experiment(config, driver, progress=print, config_path=None):
     results['seconds'] = time.perf_counter() - t0
     results['signals'] = signals
     return results
-
-
-def _jsonable(obj):
-    """Convert numpy types, tuples and paths to JSON types; non-finite floats to None."""
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, np.ndarray)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, (bool, np.bool_)):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        return float(obj) if math.isfinite(obj) else None
-    if isinstance(obj, Path):
-        return str(obj)
-    if obj is None or isinstance(obj, str):
-        return obj
-    raise TypeError(f'cannot write {type(obj).__name__} to JSON')
-
-
-def write_results(results, output_dir):
-    """
-    Write ``results.json`` and ``signals.npz``.
-
-    Parameters
-    ----------
-    results : dict
-        Results of :func:`run_experiment`.
-    output_dir : pathlib.Path
-        Output directory (exists).
-
-    Returns
-    -------
-    pathlib.Path
-        Path of ``results.json``.
-
-    """
-    data = {k: v for k, v in results.items() if k != 'signals'}
-    path = output_dir / 'results.json'
-    path.write_text(json.dumps(_jsonable(data), indent=1, allow_nan=False) + '\n',
-                    encoding='utf-8')
-    np.savez_compressed(output_dir / 'signals.npz', **results['signals'])
-    return path
-
-
-def _shown(value, kind):
-    """Format a measured value for a table."""
-    if value is None:
-        return 'n/a'
-    if kind == 'signed':
-        return f'{100.0 * value:+.3g} %'
-    if kind == 'percent':
-        return f'{100.0 * value:.3g} %'
-    return f'{value:.3g}'
-
-
-def target_rows(results):
-    """
-    Return the rows ``(what, measured, target, met)`` of the results table.
-
-    Parameters
-    ----------
-    results : dict
-        Results of :func:`run_experiment`.
-
-    Returns
-    -------
-    list of tuple of str
-        One row per target; ``met`` is yes, no or ``-`` (not measured here).
-
-    """
-    met = {True: 'yes', False: 'NO', None: '-'}
-    return [(t['what'], _shown(t['measured'], t['kind']), t['target'], met[t['met']])
-            for t in results['targets']]
-
-
-def _format_table(header, rows, markdown=False):
-    """Return a plain (aligned) or markdown table as text."""
-    if markdown:
-        lines = [header, ('---',) * len(header)] + list(rows)
-        return '\n'.join('| ' + ' | '.join(c.replace('|', '\\|') for c in row) + ' |'
-                         for row in lines)
-    widths = [max(len(row[i]) for row in [header] + list(rows)) for i in range(len(header))]
-    lines = [header, tuple('-' * w for w in widths)] + list(rows)
-    return '\n'.join(' | '.join(c.ljust(w) for c, w in zip(row, widths)).rstrip()
-                     for row in lines)
-
-
-_HEADER = ('what', 'measured', 'target', 'met')
-
-
-def _key_numbers(results):
-    """Return ``(quantity, value)`` rows of the headline numbers for the report."""
-    n, w, lin = results['noilc'], results['wiener_fit'], results['linear_fit']
-    truth, flex, ext = results['truth'], results['task_flexibility'], results['extrapolation']
-    phi = 'inf (linear)' if w['phi'] is None else f'{w["phi"]:.5g} A'
-    return [
-        ('noise floor (rms of S v)', f'{n["noise_floor_rms"]:.3e} m'),
-        ('NOILC rms error, first / last trial',
-         f'{n["rms_error"][0]:.3e} m / {n["rms_error"][-1]:.3e} m'),
-        ('first NOILC trial within 1.5 x floor (0-based)', str(n['trials_to_floor'])),
-        ('Wiener fit theta1, theta2 (truth)',
-         f'{w["theta"][0]:.5g} A s/m, {w["theta"][1]:.5g} A s^2/m '
-         f'({truth["theta1"]:.5g}, {truth["theta2"]:.5g})'),
-        ('Wiener fit phi (truth i_max)', f'{phi} ({truth["phi"]:.5g} A)'),
-        ('phi / max|f_NOILC| (paper 1.89)', _shown(w['phi_over_peak_noilc'], 'ratio')),
-        ('linear fit theta1, theta2', f'{lin["theta"][0]:.5g} A s/m, {lin["theta"][1]:.5g} '
-                                      'A s^2/m'),
-        ('relative cost, Wiener / linear', f'{w["relative_cost"]:.3e} / '
-                                           f'{lin["relative_cost"]:.3e}'),
-        ('training task rms, NOILC / linear / Wiener',
-         ' / '.join(f'{results["training"][f"rms_error_{m}"]:.3e}'
-                    for m in ('noilc', 'linear', 'wiener')) + ' m'),
-        ('theta2 spread, linear / Wiener', f'{_shown(flex["spread_linear"], "percent")} / '
-                                           f'{_shown(flex["spread_wiener"], "percent")}'),
-        ('extrapolation mean rms, linear / Wiener',
-         f'{ext["rms_error_linear"]:.3e} m / {ext["rms_error_wiener"]:.3e} m'),
-        ('wall time of the experiment', f'{results["seconds"]:.1f} s'),
-    ]
-
-
-def write_report(results, output_dir):
-    """
-    Write ``report.md``: configuration, results table and the four figures.
-
-    Parameters
-    ----------
-    results : dict
-        Results of :func:`run_experiment`.
-    output_dir : pathlib.Path
-        Output directory holding the figures.
-
-    Returns
-    -------
-    pathlib.Path
-        Path of ``report.md``.
-
-    """
-    parts = [
-        "# wirebonder_ff: reproduction of the paper's experiment", '',
-        f'- configuration: `{results["config"]}`',
-        f'- mode: {results["mode"]}; wirebonder_ff {results["version"]}',
-        f'- wall time: {results["seconds"]:.1f} s', '',
-        '## Targets (DESIGN section 5)', '',
-        _format_table(_HEADER, target_rows(results), markdown=True), '',
-        '## Headline numbers', '',
-        _format_table(('quantity', 'value'), _key_numbers(results), markdown=True), '',
-        '## Figures', '']
-    for key, (name, caption) in FIGURES.items():
-        parts += [f'![Fig. {key[3:]}]({name})', '', f'*{caption}*', '']
-    path = output_dir / 'report.md'
-    path.write_text('\n'.join(parts), encoding='utf-8')
-    return path
 
 
 def _parser():
@@ -689,7 +474,7 @@ def main(argv=None):
     except (RuntimeError, TimeoutError) as err:
         return _fail(f'the experiment failed: {err}', 1)
     rows = target_rows(results)
-    print(_format_table(_HEADER, rows))
+    print(targets_table(results))
     missed = [what for what, _, _, met in rows if met == 'NO']
     print(f'{sum(met == "yes" for *_, met in rows)} of {sum(met != "-" for *_, met in rows)} '
           f'targets met here' + (f'; missed: {"; ".join(missed)}' if missed else '')

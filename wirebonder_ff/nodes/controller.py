@@ -145,6 +145,7 @@ class ControllerNode(Node):
                                f'{self.values["servo_rate_hz"]:g} Hz, '
                                f'u_max {self.values["u_max"]:g} A, {self.scheduling}')
 
+    # -- parameters -------------------------------------------------------------------
     def _build_servo(self):
         servo = servo_from(self.values, self.sample_time)
         old = getattr(self, 'servo', None)
@@ -157,7 +158,7 @@ class ControllerNode(Node):
                for n in changed):
             self._config_dirty = True  # rebuilt at the next trial boundary
 
-    # -- trials ---------------------------------------------------------------------
+    # -- services ----------------------------------------------------------------------
     def _start_trial(self, request, response):
         if self.servo.active:
             return yaml_reply(response, False, error='a trial is running',
@@ -184,7 +185,7 @@ class ControllerNode(Node):
                           samples=int(r.size), duration_s=float(r.size * self.sample_time),
                           feedforward=values['feedforward.mode'], clipped=clipped)
 
-    # -- servo path -----------------------------------------------------------------
+    # -- servo path -------------------------------------------------------------------
     def _on_encoder(self, msg):
         """
         Answer one encoder sample.
@@ -291,7 +292,7 @@ class ControllerNode(Node):
                 f'trial {record.meta["trial_id"]} done: {record.meta["samples"]} samples, '
                 f'rms error {record.rms_error:.4g} m')
 
-    # -- diagnostics ----------------------------------------------------------------
+    # -- diagnostics ------------------------------------------------------------------
     def _publish_diagnostics(self):
         s = self.stats.summary(self.sample_time)
         level, message = DiagnosticStatus.OK, 'ok'

@@ -178,12 +178,10 @@ def run_nodes(factories, args=None, background=()):
 
     """
     import signal
-    import threading
 
     import rclpy
     from rclpy.exceptions import ParameterException
-    from rclpy.executors import (ExternalShutdownException, MultiThreadedExecutor,
-                                 SingleThreadedExecutor)
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
     from rclpy.signals import SignalHandlerOptions
 
     def interrupt(signum, frame):
@@ -205,15 +203,7 @@ def run_nodes(factories, args=None, background=()):
         for node in nodes:
             executor.add_node(node)
         if back_nodes:
-            back = MultiThreadedExecutor(num_threads=4)
-            for node in back_nodes:
-                back.add_node(node)
-
-            def spin_background():
-                _normal_scheduling()  # learning must not compete with the servo loop
-                back.spin()
-
-            threading.Thread(target=spin_background, daemon=True, name='background').start()
+            back = _spin_in_background(back_nodes)
         servo = [n for n in nodes if getattr(n, 'poll', None) is not None]
         if servo:
             poll_loop(servo, executor)
@@ -231,6 +221,24 @@ def run_nodes(factories, args=None, background=()):
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def _spin_in_background(nodes):
+    """Spin ``nodes`` in a multi-threaded executor on a thread of its own; return it."""
+    import threading
+
+    from rclpy.executors import MultiThreadedExecutor
+
+    executor = MultiThreadedExecutor(num_threads=4)
+    for node in nodes:
+        executor.add_node(node)
+
+    def spin():
+        _normal_scheduling()  # learning must not compete with the servo loop
+        executor.spin()
+
+    threading.Thread(target=spin, daemon=True, name='background').start()
+    return executor
 
 
 def run_node(factory, args=None, background=False):

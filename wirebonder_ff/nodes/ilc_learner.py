@@ -54,6 +54,7 @@ class IlcLearnerNode(Node):
 
     def __init__(self, name=ILC_LEARNER, **kwargs):
         super().__init__(name, **kwargs)
+        # Parameters, the learner built from them, its persisted state.
         self.values = declare_from_table(self, 'ilc_learner')
         check_overrides(self, 'ilc_learner')
         ParameterGuard(self, 'ilc_learner', self.values, applied=self._on_applied)
@@ -65,6 +66,7 @@ class IlcLearnerNode(Node):
         self.last_error = ''
         self.state_file = self._state_path()
         self._load_state()
+        # Publishers, services (long calls in a reentrant group), diagnostics.
         self.progress_pub = self.create_publisher(String, '~/progress', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
         group = ReentrantCallbackGroup()
@@ -75,6 +77,10 @@ class IlcLearnerNode(Node):
         self.create_timer(1.0, self._publish_diagnostics,
                           callback_group=MutuallyExclusiveCallbackGroup())
         self.get_logger().info('ilc_learner ready')
+
+    # -- parameters and the learned state ---------------------------------------------
+    def _on_applied(self, changed):
+        self.learner.apply_parameters(self.values)
 
     def _state_path(self):
         folder = self.values['state_dir']
@@ -109,9 +115,7 @@ class IlcLearnerNode(Node):
             self.last_error = f'cannot save the learned state to {self.state_file}: {err}'
             self.get_logger().error(self.last_error)
 
-    def _on_applied(self, changed):
-        self.learner.apply_parameters(self.values)
-
+    # -- services ---------------------------------------------------------------------
     def _guarded(self, service, handler):
         def call(request, response):
             if not self._busy.acquire(blocking=False):
@@ -211,6 +215,7 @@ class IlcLearnerNode(Node):
         clear_state(self.state_file)
         return {'reset': True, 'state_file': str(self.state_file)}
 
+    # -- diagnostics ------------------------------------------------------------------
     def _publish_diagnostics(self):
         lr = self.learner
         level = DiagnosticStatus.WARN if self.last_error else DiagnosticStatus.OK
