@@ -17,6 +17,7 @@ import yaml
 from .feedback import PidGains
 from .plant import PlantParameters
 from .reference import TaskSpec
+from .saturation import SATURATION_SHAPES
 from .simulation import FEEDFORWARD_MODES, FeedforwardSpec, HomingSpec
 
 __all__ = ['ParameterSpec', 'PARAMETERS', 'check_value', 'node_defaults', 'Config',
@@ -60,6 +61,10 @@ def _p(*args, **kwargs):
 
 
 _MODES = ('lockstep', 'realtime')
+#: Default measured saturation curve of ``saturation.shape: table``: the default
+#: tanh (i_max = 10 A) sampled at 0 .. 30 A, odd extension below 0.
+_TABLE_CURRENT = (0.0, 2.5, 5.0, 7.5, 10.0, 15.0, 20.0, 30.0)
+_TABLE_FORCE = tuple(round(10.0 * math.tanh(c / 10.0), 4) for c in _TABLE_CURRENT)
 
 PARAMETERS = {
     'plant_simulator': (
@@ -73,6 +78,25 @@ PARAMETERS = {
         _p('flex_damping', 0.05, 'flexible mode relative damping [-]', 0.0, 10.0),
         _p('brake_damping', 150.0, 'dynamic brake of the disabled amplifier (realtime, no '
            'command for command_timeout) [N s/m]', 0.0, 1e6),
+        _p('saturation.shape', 'tanh', 'current saturation curve: tanh (i_max tanh(u / '
+           'i_max)), algebraic (u / sqrt(1 + (u / i_max)^2)) or table (measured)',
+           choices=SATURATION_SHAPES),
+        _p('saturation.table_current', list(_TABLE_CURRENT), 'measured saturation curve '
+           '(shape table): commanded currents, strictly increasing, starting at 0 (odd '
+           'extension) or spanning 0 [A]', -1e6, 1e6, max_length=256),
+        _p('saturation.table_force', list(_TABLE_FORCE), 'measured saturation curve '
+           '(shape table): the equivalent linear (force-producing) currents, strictly '
+           'increasing [A]', -1e6, 1e6, max_length=256),
+        _p('friction.coulomb', 0.0, 'Coulomb friction force F_c [N], 0 = off', 0.0, 1e5),
+        _p('friction.smoothing_velocity', 1e-3, 'friction sign smoothed as tanh(v / v_s): '
+           'v_s [m/s]', 1e-9, 10.0),
+        _p('force_ripple.amplitude', 0.0, 'force ripple a [-], Kf(x) = Kf (1 + a sin(2 pi x '
+           '/ period)), 0 = off', 0.0, 0.99),
+        _p('force_ripple.period', 0.03, 'force ripple spatial period [m]', 1e-6, 10.0),
+        _p('current_loop.bandwidth_hz', 0.0, 'bandwidth of the first-order current loop '
+           '[Hz], 0 = ideal', 0.0, 1e6),
+        _p('delay_samples', 0, 'transport delay of the command inside the drive [samples]',
+           0, 1000),
         _p('servo_rate_hz', 2000.0, 'servo (sample) rate [Hz]', 10.0, 1e5),
         _p('mode', 'lockstep', 'lockstep (deterministic) or realtime (wall clock)',
            choices=_MODES),
@@ -264,7 +288,16 @@ class Config:
             i_max=p['i_max'], servo_rate_hz=p['servo_rate_hz'], noise_std=p['noise_std'],
             encoder_resolution=p['encoder_resolution'],
             flex_frequency_hz=p['flex_frequency_hz'], flex_damping=p['flex_damping'],
-            seed=p['seed'], brake_damping=p['brake_damping'])
+            seed=p['seed'], brake_damping=p['brake_damping'],
+            saturation_shape=p['saturation.shape'],
+            table_current=tuple(p['saturation.table_current']),
+            table_force=tuple(p['saturation.table_force']),
+            friction_coulomb=p['friction.coulomb'],
+            friction_smoothing_velocity=p['friction.smoothing_velocity'],
+            ripple_amplitude=p['force_ripple.amplitude'],
+            ripple_period=p['force_ripple.period'],
+            current_loop_bandwidth_hz=p['current_loop.bandwidth_hz'],
+            delay_samples=p['delay_samples'])
 
     @property
     def nominal_model(self):
