@@ -51,14 +51,17 @@ __all__ = [
 
 #: Upper bound of the sub-steps per sample of the nonlinear integration; a
 #: friction smoothing velocity that would need more is refused.
-MAX_SUBSTEPS = 64
+MAX_SUBSTEPS = 200
 #: Sub-steps are chosen so that h * max|d(force / m)/dv| <= SUBSTEP_STIFFNESS (the
 #: friction's stiffness) and, with force ripple and a current loop, h * w_c <=
 #: SUBSTEP_BANDWIDTH (the current's transient inside the ripple force), and never
 #: fewer than MIN_SUBSTEPS. Measured against solve_ivp (test_core_plant_physics):
-#: a closed-loop trial's error agrees within 0.2 nm, far below the 5 nm encoder step.
+#: a closed-loop trial agrees within 0.5 nm, a tenth of the 5 nm encoder step.
 SUBSTEP_STIFFNESS = 0.125
-SUBSTEP_BANDWIDTH = 1.2
+SUBSTEP_BANDWIDTH = 0.6
+#: ... and h <= v_s / SUBSTEP_ACCELERATION [m/s^2]: a velocity reversal at that
+#: acceleration crosses the smoothing band in one sub-step.
+SUBSTEP_ACCELERATION = 40.0
 MIN_SUBSTEPS = 8
 
 
@@ -200,13 +203,17 @@ class PlantParameters:
         Sub-steps M per sample of the nonlinear integration (1 when it is not needed).
 
         ``M >= MIN_SUBSTEPS``, ``(Ts / M) F_c / (m v_s) <= SUBSTEP_STIFFNESS`` (the
-        friction's largest slope, as a rate, resolved by the explicit stages) and,
-        with ripple, ``(Ts / M) w_c <= SUBSTEP_BANDWIDTH``.
+        friction's largest slope, as a rate, resolved by the explicit stages),
+        ``(Ts / M) SUBSTEP_ACCELERATION <= v_s`` with friction and, with ripple,
+        ``(Ts / M) w_c <= SUBSTEP_BANDWIDTH``.
         """
         if not self.nonlinear_dynamics:
             return 1
         stiffness = self.friction_coulomb / (self.mass * self.friction_smoothing_velocity)
         m = max(MIN_SUBSTEPS, math.ceil(stiffness * self.sample_time / SUBSTEP_STIFFNESS - 1e-9))
+        if self.friction_coulomb > 0.0:
+            m = max(m, math.ceil(self.sample_time * SUBSTEP_ACCELERATION
+                                 / self.friction_smoothing_velocity - 1e-9))
         if self.ripple_amplitude > 0.0:
             wc = 2.0 * math.pi * self.current_loop_bandwidth_hz
             m = max(m, math.ceil(wc * self.sample_time / SUBSTEP_BANDWIDTH - 1e-9))
