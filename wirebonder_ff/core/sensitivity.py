@@ -192,6 +192,29 @@ class ProcessSensitivity(StateSpaceFilter):
                                              pid_transfer_function(gains, ts))
         return cls(*ss, sample_time=ts)
 
+    @classmethod
+    def from_nominal(cls, model, gains):
+        """
+        Build SP_hat from a nominal model with any number of flexible modes.
+
+        Parameters
+        ----------
+        model : wirebonder_ff.core.nominal.NominalModel
+            Nominal model (rigid body times its mode factors) and servo rate.
+        gains : wirebonder_ff.core.feedback.PidGains
+            Feedback gains.
+
+        Returns
+        -------
+        ProcessSensitivity
+            The operator; for a model without modes or with one it equals
+            :meth:`from_models` of the same parameters.
+
+        """
+        ts = model.sample_time
+        ss = closed_loop_process_sensitivity(model.discrete(), pid_transfer_function(gains, ts))
+        return cls(*ss, sample_time=ts)
+
 
 def _invariant_zpk(a, b, c, d):
     """
