@@ -200,8 +200,8 @@ class Excitation:
 
 
 def design_excitation(sample_time, i_max, u_max, band_hz=(5.0, 950.0), period_samples=2000,
-                      periods=6, peak_fraction=0.1, lines='odd', knee_hz=200.0,
-                      velocity=0.02, start=0.0, ramp_samples=400, seed=0):
+                      periods=4, peak_fraction=0.1, lines='odd', knee_hz=200.0,
+                      velocity=0.03, start=0.0, ramp_samples=400, seed=0):
     """
     Plan a periodic multisine excitation trial on a constant-velocity move.
 
@@ -651,7 +651,7 @@ def _fit(theta0, n_modes, freqs, g, weight, ts, bounds):
         r = (_model_frf(theta, n_modes, freqs, ts) - g) * weight
         return np.concatenate([r.real, r.imag])
     sol = least_squares(residual, theta0, bounds=bounds, x_scale='jac', method='trf',
-                        max_nfev=200 * (len(theta0) + 1))
+                        max_nfev=40 * (len(theta0) + 1))
     return sol
 
 
@@ -738,9 +738,9 @@ def fit_nominal_model(est, motor_constant, max_modes=3, min_snr=10.0, max_fit_er
     if not a2 > 0.0:
         raise IdentificationError('the low-frequency FRF is not that of a mass (negative '
                                   'or zero m/Kf): check the sign of the encoder and drive')
-    lo_b = [-np.inf, 0.0]
-    hi_b = [np.inf, np.inf]
-    theta = np.array([math.log(a2), max(a1 / a2, 0.0)])
+    lo_b = [math.log(a2) - 5.0, 0.0]     # m/Kf within a factor e^5 of the first guess
+    hi_b = [math.log(a2) + 5.0, 1e3 / ts]
+    theta = np.array([math.log(a2), min(max(a1 / a2, 0.0), 1e2 / ts)])
     band = (freqs[0], freqs[-1])
     wn_lo, wn_hi = 2.0 * np.pi * 0.5 * band[0], 2.0 * np.pi * 0.5 / ts * 0.999
     sol = _fit(theta, 0, freqs, g, weight, ts, (lo_b, hi_b))
@@ -757,6 +757,10 @@ def fit_nominal_model(est, motor_constant, max_modes=3, min_snr=10.0, max_fit_er
         known = [math.exp(prev_sol.x[2 + 2 * i]) / (2 * np.pi) for i in range(prev_n)]
         for fk in known:  # not the same mode twice
             dev = np.where(np.abs(freqs - fk) < 0.05 * fk, 0.0, dev)
+        # Only where the misfit is significant (running mean of the squared
+        # weighted residual over 5 lines above 9, i.e. 3 std).
+        z2 = np.convolve(np.abs((g - model) * weight) ** 2, np.ones(5) / 5.0, mode='same')
+        dev = np.where(z2 > 9.0, dev, 0.0)
         i_pk = int(np.argmax(dev))
         if dev[i_pk] <= 1.0:
             break

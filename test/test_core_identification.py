@@ -1,0 +1,160 @@
+"""
+Identification from excitation trials run by the core simulation (records only).
+
+Plants varied around the default config: mass and motor constant +-30 %, one
+flexible mode at 300-800 Hz with damping 0.01-0.05, noise at the default 20 nm.
+The identifier sees only the records (r, y, e, f, u) and the configured Kf.
+"""
+
+from dataclasses import replace
+import functools
+import math
+import time
+
+import numpy as np
+import pytest
+
+from wirebonder_ff.core.config import config_from_dict
+from wirebonder_ff.core.feedback import DiscreteFeedback
+from wirebonder_ff.core.identification import (design_excitation, estimate_frf,
+                                               fit_nominal_model, identify,
+                                               IdentificationError)
+from wirebonder_ff.core.nominal import NominalModel
+from wirebonder_ff.core.plant import HammersteinPlant, PlantParameters
+from wirebonder_ff.core.sensitivity import ProcessSensitivity
+from wirebonder_ff.core.simulation import run_trial, ServoController
+
+CONFIG = config_from_dict({})
+TS = CONFIG.plant.sample_time
+KF_CONFIGURED = 14.6    # the learner's model.motor_constant (the truth is 15 x factor)
+
+PLANTS = {
+    'rigid': dict(),
+    'flex_300_z0.01': dict(flex_frequency_hz=300.0, flex_damping=0.01),
+    'flex_800_z0.05': dict(flex_frequency_hz=800.0, flex_damping=0.05),
+    'heavy_weak_flex_400': dict(mass=0.9 * 1.3, motor_constant=15.0 * 0.7,
+                                flex_frequency_hz=400.0, flex_damping=0.02),
+    'light_strong_flex_600': dict(mass=0.9 * 0.7, motor_constant=15.0 * 1.3,
+                                  flex_frequency_hz=600.0, flex_damping=0.03),
+}
+
+
+def excitation_record(plant_kwargs, **design_kwargs):
+    plant = PlantParameters(**plant_kwargs)
+    ex = design_excitation(TS, 10.0, 12.0, **design_kwargs)
+    controller = ServoController(DiscreteFeedback.from_gains(CONFIG.gains, TS), 12.0, 2e-3)
+    return ex, run_trial(HammersteinPlant(plant), controller, ex.r, ex.f), plant
+
+
+@functools.lru_cache(maxsize=None)
+def identified(name):
+    ex, rec, plant = excitation_record(PLANTS[name])
+    return identify(ex.design, rec, KF_CONFIGURED), plant, rec
+
+
+@pytest.mark.parametrize('name', list(PLANTS))
+def test_identified_model_matches_the_truth(name):
+    res, plant, rec = identified(name)
+    assert not rec.meta['aborted']
+    truth = plant.mass / plant.motor_constant
+    assert res.mass_over_kf == pytest.approx(truth, rel=0.02)
+    assert res.mass == pytest.approx(KF_CONFIGURED * res.mass_over_kf)
+    if plant.flex_frequency_hz > 0.0:
+        assert len(res.flex_modes) == 1, res.flex_modes
+        f_hz, zeta = res.flex_modes[0]
+        assert f_hz == pytest.approx(plant.flex_frequency_hz, rel=0.03)
+        assert zeta == pytest.approx(plant.flex_damping, rel=0.3)
+    else:
+        assert res.flex_modes == []
+    assert res.fit_error < 0.05
+    d = res.as_dict()
+    assert set(d) == {'mass_over_kf', 'damping_over_kf', 'flex_modes', 'fit_error', 'seconds'}
+    assert 0.0 < d['seconds'] < 30.0
+
+
+def test_frf_std_matches_the_error_against_the_truth():
+    res, plant, _ = identified('flex_300_z0.01')
+    truth = NominalModel.from_plant_parameters(plant).frequency_response(res.frequencies)
+    z = np.abs(res.frf - truth) / res.frf_std
+    # The variance from the period spread plus the distortion lines covers the
+    # error: rms of the normalised error near 1, few lines beyond 4 std (a std
+    # from 4 periods has 3 degrees of freedom per line: heavy tails, ~5 % seen).
+    assert 0.3 < float(np.sqrt(np.mean(z ** 2))) < 2.0
+    assert np.mean(z > 4.0) < 0.1
+    assert np.mean(z > 10.0) < 0.01
+
+
+def test_excitation_respects_the_limits():
+    ex = design_excitation(TS, 10.0, 12.0, peak_fraction=0.1, velocity=0.03)
+    d = ex.design
+    assert np.max(np.abs(ex.f)) == pytest.approx(1.0, rel=1e-9)
+    assert d.crest_factor < 2.0
+    assert ex.r.shape == ex.f.shape == (d.samples,)
+    v = np.diff(ex.r) / TS
+    seg = slice(d.ramp_samples + 1, d.samples - d.ramp_samples - 1)
+    assert np.allclose(v[seg], 0.03)
+    assert v[0] == 0.0 and abs(v[-1]) < 1e-6
+    assert set(d.lines).isdisjoint(d.detection_lines)
+    assert all(b % 2 == 1 for b in d.lines)
+    # A smaller u_max bounds the peak instead of i_max.
+    assert np.max(np.abs(design_excitation(TS, 10.0, 4.0).f)) == pytest.approx(0.4)
+
+
+def test_nominal_sensitivity_equals_the_plant_parameter_one():
+    for flex in (0.0, 300.0):
+        params = replace(CONFIG.nominal_model, flex_frequency_hz=flex, flex_damping=0.02)
+        a = ProcessSensitivity.from_models(params, CONFIG.gains)
+        b = ProcessSensitivity.from_nominal(NominalModel.from_plant_parameters(params),
+                                            CONFIG.gains)
+        x = np.random.default_rng(0).standard_normal(3000)
+        assert np.max(np.abs(a.apply(x) - b.apply(x))) <= 1e-9 * np.max(np.abs(a.apply(x)))
+
+
+def test_refuses_too_few_periods():
+    ex, rec, _ = excitation_record({}, periods=3)
+    with pytest.raises(IdentificationError, match='periods'):
+        estimate_frf(ex.design, rec, min_periods=4)
+    with pytest.raises(IdentificationError, match='samples'):
+        estimate_frf(ex.design, rec.signals[:, :ex.design.samples // 2])
+
+
+def test_refuses_non_finite_and_aborted_records():
+    ex, rec, _ = excitation_record({}, periods=3)
+    bad = rec.signals.copy()
+    bad[1, ex.design.period_samples + 7] = math.nan
+    bad[2, ex.design.period_samples + 7] = math.nan
+    with pytest.raises(IdentificationError, match='non-finite'):
+        estimate_frf(ex.design, bad)
+    rec.meta['aborted'] = True
+    with pytest.raises(IdentificationError, match='aborted'):
+        estimate_frf(ex.design, rec)
+
+
+def test_refuses_low_snr():
+    ex, rec, _ = excitation_record(dict(noise_std=2e-6), periods=3, peak_fraction=0.005)
+    with pytest.raises(IdentificationError, match='SNR'):
+        identify(ex.design, rec, KF_CONFIGURED)
+
+
+def test_refuses_a_mode_at_the_band_edge():
+    ex, rec, _ = excitation_record(dict(flex_frequency_hz=400.0, flex_damping=0.02),
+                                   band_hz=(5.0, 402.0))
+    with pytest.raises(IdentificationError, match='edge'):
+        identify(ex.design, rec, KF_CONFIGURED)
+
+
+def test_refuses_a_model_form_that_does_not_fit():
+    # Three sample delays in the drive (outside the model form): a large misfit.
+    ex, rec, _ = excitation_record({}, periods=3)
+    sig = rec.signals.copy()
+    sig[4] = np.roll(sig[4], -3)     # u three samples ahead of what drove y
+    with pytest.raises(IdentificationError, match='misfit|SNR'):
+        identify(ex.design, sig, KF_CONFIGURED)
+
+
+def test_identification_time():
+    ex, rec, _ = excitation_record(PLANTS['flex_300_z0.01'])
+    t0 = time.perf_counter()
+    est = estimate_frf(ex.design, rec)
+    fit_nominal_model(est, KF_CONFIGURED)
+    assert time.perf_counter() - t0 < 30.0
