@@ -147,12 +147,12 @@ class ExcitationDesign:
 
     @property
     def transient_samples(self):
-        """Samples discarded before the first analysed period (one period)."""
+        """Return the samples discarded before the first analysed period (one period)."""
         return self.period_samples
 
     @property
     def samples(self):
-        """Samples of the whole trial N."""
+        """Return the number of samples of the whole trial N."""
         return (self.periods + 1) * self.period_samples + self.ramp_samples
 
     @property
