@@ -11,7 +11,12 @@ developed case). theta is learned over trials with the norm-optimal update
 ``w = w_relative * sigma_max(SP_hat Psi)^2``. In the developed case the update
 acts on the virtual input ``x = Psi theta`` (the input of h), where the
 compensated plant ``P g(h(x))`` is close to linear, so the same linear model
-serves both cases.
+serves both cases. The same holds for any fixed nonlinearity of
+:mod:`wirebonder_ff.core.nonlinearity` (atanh, algebraic, monotone) and any
+basis selection of :func:`~wirebonder_ff.core.wiener.feedforward_basis`: the
+runner applies ``h`` (e.g. with
+:func:`~wirebonder_ff.core.feedforward_models.model_feedforward`), the update
+only needs ``SP_hat Psi``.
 """
 
 import math
@@ -19,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .wiener import feedforward_basis
+from .wiener import COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis
 
 __all__ = ['BasisIlc', 'IlcBfResult', 'run_ilc_bf']
 
@@ -38,19 +43,25 @@ class BasisIlc:
         Robustness weight relative to ``sigma_max(SP_hat Psi)^2``, >= 0.
     gain : float
         Learning gain in (0, 1].
+    bases : sequence of str
+        Basis names (one theta per basis); default the paper's.
+    coulomb_velocity : float
+        Smoothing velocity of the ``coulomb`` basis [m/s].
 
     """
 
-    def __init__(self, sp, r, w_relative=1e-8, gain=1.0):
+    def __init__(self, sp, r, w_relative=1e-8, gain=1.0, bases=DEFAULT_BASES,
+                 coulomb_velocity=COULOMB_VELOCITY):
         if not (w_relative >= 0.0 and math.isfinite(w_relative)):
             raise ValueError(f'w_relative = {w_relative!r} must be finite and >= 0')
         if not (0.0 < gain <= 1.0):
             raise ValueError(f'gain = {gain!r} must be in (0, 1]')
-        self.basis = feedforward_basis(r, sp.sample_time)
-        phi = sp.apply(self.basis).T  # (N, 2): SP_hat Psi
+        self.basis = feedforward_basis(r, sp.sample_time, bases, coulomb_velocity)
+        phi = sp.apply(self.basis).T  # (N, n): SP_hat Psi
         gram = phi.T @ phi
         w = w_relative * float(np.linalg.eigvalsh(gram)[-1])
-        self._learn = gain * np.linalg.solve(gram + w * np.eye(2), phi.T)  # (2, N)
+        self._learn = gain * np.linalg.solve(gram + w * np.eye(len(self.basis)),
+                                             phi.T)  # (n, N)
 
     def update(self, theta, error):
         """
@@ -59,7 +70,7 @@ class BasisIlc:
         Parameters
         ----------
         theta : array_like
-            ``theta_j`` [A s/m, A s^2/m].
+            ``theta_j``, one value per basis (``[A s/m, A s^2/m]`` for the paper's).
         error : numpy.ndarray
             Measured error e_j [m], shape ``(N,)``.
 
@@ -72,7 +83,10 @@ class BasisIlc:
         e = np.asarray(error, dtype=float)
         if e.shape != (self._learn.shape[1],) or not np.all(np.isfinite(e)):
             raise ValueError('the error must be finite and as long as the reference')
-        return np.asarray(theta, dtype=float) + self._learn @ e
+        theta = np.asarray(theta, dtype=float)
+        if theta.shape != (self._learn.shape[0],):
+            raise ValueError(f'theta has {theta.size} values, the basis {self._learn.shape[0]}')
+        return theta + self._learn @ e
 
 
 @dataclass
@@ -90,6 +104,11 @@ class IlcBfResult:
         Rms error of each trial [m].
     phi : float
         Fixed saturation parameter (``inf`` for the linear case).
+    bases : tuple of str
+        The basis theta belongs to.
+    nonlinearity : dict
+        The fixed nonlinearity, ``{'name': ..., **parameters}`` (empty: the
+        paper's, given by ``phi``).
 
     """
 
@@ -97,10 +116,13 @@ class IlcBfResult:
     thetas: list = field(default_factory=list)
     rms_error: list = field(default_factory=list)
     phi: float = math.inf
+    bases: tuple = DEFAULT_BASES
+    nonlinearity: dict = field(default_factory=dict)
 
 
 def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gain=1.0,
-               progress=None):
+               progress=None, bases=DEFAULT_BASES, nonlinearity=None,
+               coulomb_velocity=COULOMB_VELOCITY):
     """
     Learn theta over trials with a trial runner.
 
@@ -124,6 +146,14 @@ def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gai
         See :class:`BasisIlc`.
     progress : callable, optional
         ``progress(trial_index, theta, record)`` after every trial.
+    bases : sequence of str
+        Basis of theta (the runner must use the same).
+    nonlinearity : Nonlinearity, optional
+        The fixed h the runner applies (any of
+        :mod:`wirebonder_ff.core.nonlinearity`), recorded in the result; the
+        update does not depend on it (see the module docstring).
+    coulomb_velocity : float
+        Smoothing velocity of the ``coulomb`` basis [m/s].
 
     Returns
     -------
@@ -131,9 +161,12 @@ def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gai
         The learning history.
 
     """
-    learner = BasisIlc(sp, r, w_relative, gain)
+    learner = BasisIlc(sp, r, w_relative, gain, bases, coulomb_velocity)
     theta = np.asarray(theta0, dtype=float)
-    result = IlcBfResult(theta=theta, phi=phi)
+    described = {}
+    if nonlinearity is not None:
+        described = {'name': nonlinearity.name, **nonlinearity.parameters()}
+    result = IlcBfResult(theta=theta, phi=phi, bases=tuple(bases), nonlinearity=described)
     for j in range(int(trials)):
         rec = runner(theta)
         result.thetas.append([float(v) for v in theta])

@@ -1,0 +1,684 @@
+"""
+Feedforward model classes, their control-relevant fit and the choice between them.
+
+A model is a basis selection and an output nonlinearity (see
+:mod:`wirebonder_ff.core.nonlinearity`)::
+
+    f = h(Psi(r) theta),   Psi(r) = feedforward_basis(r, Ts, bases)
+
+Every candidate is fitted with the paper's control-relevant cost (eq. 10)
+``K = ||SP_hat (f_NOILC - h(Psi(r) theta))||^2``: a global stage where the
+problem is not convex (the phi grid of :func:`~wirebonder_ff.core.wiener.fit_wiener`
+for ``atanh`` and ``algebraic``; for ``monotone`` the starts of the identity and
+of the fitted atanh and algebraic curves, projected on the knots), then
+trust-region least squares with the analytic Jacobian. The parameter
+uncertainty is ``cov = (J^T J)^-1 K / (n - p)``.
+
+The choice (:func:`choose_model`) is by K-fold cross-validation over the moves
+of the training task, with a tie rule for the number of parameters; see its
+docstring for why.
+"""
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from .nonlinearity import make_nonlinearity, Monotone, NONLINEARITIES
+from .wiener import (_validate_fit_data, COULOMB_VELOCITY, DEFAULT_BASES, DOMAIN_MARGIN,
+                     feedforward_basis, feedforward_operator, validate_bases)
+
+__all__ = ['ModelSpec', 'CANDIDATES', 'DEFAULT_CANDIDATES', 'parse_candidate', 'ModelFit',
+           'fit_model', 'move_windows', 'ModelChoice', 'choose_model', 'model_feedforward',
+           'TIE_TOLERANCE']
+
+#: Relative tie of the cross-validated cost within which fewer parameters win.
+TIE_TOLERANCE = 0.05
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """
+    One model class: its basis and its nonlinearity.
+
+    Attributes
+    ----------
+    name : str
+        Key in results.json ``models``.
+    bases : tuple of str
+        Basis names, see :data:`~wirebonder_ff.core.wiener.BASES`.
+    nonlinearity : str
+        One of :data:`~wirebonder_ff.core.nonlinearity.NONLINEARITIES`.
+    coulomb_velocity : float
+        Smoothing velocity of the ``coulomb`` basis [m/s].
+    knots : int
+        Number of knots of a ``monotone`` nonlinearity.
+
+    """
+
+    name: str
+    bases: tuple = DEFAULT_BASES
+    nonlinearity: str = 'atanh'
+    coulomb_velocity: float = COULOMB_VELOCITY
+    knots: int = 4
+
+    def __post_init__(self):
+        """Validate; raise ``ValueError`` naming the bad field."""
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f'model name {self.name!r} must be a non-empty string')
+        object.__setattr__(self, 'bases', validate_bases(self.bases))
+        if self.nonlinearity not in NONLINEARITIES:
+            raise ValueError(f'model {self.name}: nonlinearity {self.nonlinearity!r} must be '
+                             f'one of {", ".join(NONLINEARITIES)}')
+        if not (math.isfinite(self.coulomb_velocity) and self.coulomb_velocity > 0.0):
+            raise ValueError(f'model {self.name}: coulomb_velocity must be finite and > 0')
+        if not (isinstance(self.knots, int) and 1 <= self.knots <= 16):
+            raise ValueError(f'model {self.name}: knots = {self.knots!r} must be in 1 .. 16')
+
+    @property
+    def n_parameters(self):
+        """Number of fitted parameters (theta plus those of h)."""
+        extra = {'identity': 0, 'atanh': 1, 'algebraic': 1, 'monotone': self.knots}
+        return len(self.bases) + extra[self.nonlinearity]
+
+    def as_dict(self):
+        """Plain-Python form."""
+        out = {'bases': list(self.bases), 'nonlinearity': self.nonlinearity}
+        if 'coulomb' in self.bases:
+            out['coulomb_velocity'] = float(self.coulomb_velocity)
+        if self.nonlinearity == 'monotone':
+            out['knots'] = int(self.knots)
+        return out
+
+
+_VA = DEFAULT_BASES
+_VAC = ('velocity', 'acceleration', 'coulomb')
+
+#: Named model classes that ``fit.candidates`` may list.
+CANDIDATES = {
+    'paper': ModelSpec('paper', _VA, 'atanh'),
+    'linear': ModelSpec('linear', _VA, 'identity'),
+    'coulomb': ModelSpec('coulomb', _VAC, 'atanh'),
+    'algebraic': ModelSpec('algebraic', _VA, 'algebraic'),
+    'coulomb_algebraic': ModelSpec('coulomb_algebraic', _VAC, 'algebraic'),
+    'monotone': ModelSpec('monotone', _VA, 'monotone'),
+    'coulomb_monotone': ModelSpec('coulomb_monotone', _VAC, 'monotone'),
+    'jerk': ModelSpec('jerk', _VA + ('jerk',), 'atanh'),
+}
+
+#: The default ``fit.candidates``: the paper's model, the linear one it replaces, and one
+#: model per deviation of the plant from it (Coulomb friction, a saturation that is not a
+#: tanh) plus the most general one for both at once.
+DEFAULT_CANDIDATES = tuple(CANDIDATES[k] for k in
+                           ('paper', 'linear', 'coulomb', 'algebraic', 'coulomb_monotone'))
+
+
+def parse_candidate(text):
+    """
+    Model class from a ``fit.candidates`` entry.
+
+    Parameters
+    ----------
+    text : str
+        A name of :data:`CANDIDATES`, or ``'[name=]basis+basis+...:nonlinearity'``,
+        e.g. ``'velocity+acceleration+jerk:algebraic'``.
+
+    Returns
+    -------
+    ModelSpec
+
+    """
+    text = str(text).strip()
+    if text in CANDIDATES:
+        return CANDIDATES[text]
+    name, _, body = text.rpartition('=')
+    bases, sep, nonlin = body.partition(':')
+    if not sep:
+        raise ValueError(f'fit.candidates entry {text!r} must be one of '
+                         f'{", ".join(CANDIDATES)} or "basis+basis:nonlinearity"')
+    bases = tuple(b.strip() for b in bases.split('+'))
+    return ModelSpec(name.strip() or body, bases, nonlin.strip())
+
+
+def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
+                      coulomb_velocity=COULOMB_VELOCITY, margin=DOMAIN_MARGIN):
+    """
+    Compute the feedforward of a model for one reference, as the controller does.
+
+    Parameters
+    ----------
+    r : numpy.ndarray
+        Reference [m], shape ``(N,)``.
+    sample_time : float
+        Ts [s].
+    bases : sequence of str
+        Basis names.
+    theta : array_like
+        One gain per basis [A per unit of the basis].
+    nonlinearity : str or Nonlinearity
+        Name (with ``params``) or instance.
+    params : dict, optional
+        Persistent parameters of the nonlinearity (``{'phi': ...}``,
+        ``{'knots': [...], 'log_slopes': [...]}``).
+    coulomb_velocity : float
+        Smoothing velocity of the ``coulomb`` basis [m/s].
+    margin : float
+        Domain guard margin.
+
+    Returns
+    -------
+    f : numpy.ndarray
+        Feedforward [A], shape ``(N,)``, finite.
+    clipped : int
+        Samples at the domain guard.
+
+    """
+    h = nonlinearity if not isinstance(nonlinearity, str) else \
+        make_nonlinearity(nonlinearity, params)
+    basis = feedforward_basis(r, sample_time, bases, coulomb_velocity)
+    theta = np.asarray(theta, dtype=float)
+    if theta.shape != (len(basis),) or not np.all(np.isfinite(theta)):
+        raise ValueError(f'feedforward.theta = {theta.tolist()} must be {len(basis)} finite '
+                         f'values, one per basis {list(bases)}')
+    return h(feedforward_operator(theta, basis), margin)
+
+
+@dataclass
+class ModelFit:
+    """
+    A fitted model.
+
+    Attributes
+    ----------
+    spec : ModelSpec
+        The model class.
+    theta : numpy.ndarray
+        One gain per basis.
+    nonlinearity : Nonlinearity
+        The fitted h.
+    cost : float
+        ``K`` on the residual samples used [m^2].
+    relative_cost : float
+        ``K / ||SP_hat f_NOILC||^2`` on the same samples [-].
+    std : dict
+        Standard deviations: ``theta`` (list, one per basis) and those of the
+        nonlinearity's parameters (``phi`` or ``log_slopes``).
+    clipped : int
+        Samples at the domain guard in the optimum.
+    seconds : float
+        Wall time [s].
+    cv : dict
+        Cross-validation, filled by :func:`choose_model`.
+    grid : dict
+        The phi search (``phi``, ``cost``) of atanh and algebraic fits.
+
+    """
+
+    spec: ModelSpec
+    theta: np.ndarray
+    nonlinearity: object
+    cost: float
+    relative_cost: float
+    std: dict = field(default_factory=dict)
+    clipped: int = 0
+    seconds: float = 0.0
+    cv: dict = field(default_factory=dict)
+    grid: dict = field(default_factory=dict)
+
+    @property
+    def n_parameters(self):
+        """Number of fitted parameters."""
+        return self.spec.n_parameters
+
+    def parameters(self):
+        """``{'theta': [...], **nonlinearity parameters}`` (floats and lists)."""
+        return {'theta': [float(v) for v in self.theta], **self.nonlinearity.parameters()}
+
+    def feedforward(self, r, sample_time, margin=DOMAIN_MARGIN):
+        """``(f, clipped)`` of this model for a reference; see :func:`model_feedforward`."""
+        return model_feedforward(r, sample_time, self.spec.bases, self.theta,
+                                 self.nonlinearity, coulomb_velocity=self.spec.coulomb_velocity,
+                                 margin=margin)
+
+    def as_dict(self):
+        """results.json ``models`` entry."""
+        out = self.spec.as_dict()
+        out.update({'parameters': self.parameters(), 'n_parameters': self.n_parameters,
+                    'cost': float(self.cost), 'relative_cost': float(self.relative_cost),
+                    'std': self.std, 'clipped': int(self.clipped),
+                    'seconds': float(self.seconds)})
+        if self.cv:
+            out['cv'] = self.cv
+        return out
+
+    @classmethod
+    def from_dict(cls, name, data):
+        """Rebuild from :meth:`as_dict` output."""
+        spec = ModelSpec(name, tuple(data['bases']), data['nonlinearity'],
+                         float(data.get('coulomb_velocity', COULOMB_VELOCITY)),
+                         int(data.get('knots', 4)))
+        params = dict(data['parameters'])
+        theta = np.asarray(params.pop('theta'), dtype=float)
+        if theta.shape != (len(spec.bases),):
+            raise ValueError(f'model {name}: theta has {theta.size} values, bases '
+                             f'{len(spec.bases)}')
+        return cls(spec=spec, theta=theta,
+                   nonlinearity=make_nonlinearity(spec.nonlinearity, params),
+                   cost=float(data['cost']), relative_cost=float(data['relative_cost']),
+                   std=dict(data.get('std', {})), clipped=int(data.get('clipped', 0)),
+                   seconds=float(data.get('seconds', 0.0)), cv=dict(data.get('cv', {})))
+
+
+class _ModelProblem:
+    """Scaled, weighted residuals ``w SP_hat (f - h(Psi theta)) / sigma`` and Jacobian."""
+
+    def __init__(self, sp, f_target, basis, margin, weights):
+        self.sp = sp
+        self.scale = 1.0 / sp.gain_scale
+        self.w = weights
+        self.target = sp.apply(f_target) * self.scale
+        if weights is not None:
+            self.target *= weights
+        self.basis = basis
+        self.margin = margin
+        self.nb = len(basis)
+
+    def residual_and_jacobian(self, theta, h, with_p=True):
+        x = feedforward_operator(theta, self.basis)
+        hx, dh_dx, dh_dp, clipped = h.derivatives(x, self.margin)
+        n_p = dh_dp.shape[0] if with_p else 0
+        stacked = np.empty((1 + self.nb + n_p, x.size))
+        stacked[0] = hx
+        for i in range(self.nb):
+            np.multiply(dh_dx, self.basis[i], out=stacked[1 + i])
+        if n_p:
+            stacked[1 + self.nb:] = dh_dp
+        filtered = self.sp.apply(stacked)
+        filtered *= self.scale
+        if self.w is not None:
+            filtered *= self.w
+        res = self.target - filtered[0]
+        return res, -filtered[1:].T, clipped
+
+    def theta_for_h(self, theta, h, iterations=30, rtol=1e-12):
+        """Gauss-Newton on theta with h fixed (as ``wiener._Problem.theta_for_mu``)."""
+        theta = np.array(theta, dtype=float)
+        res, jac, _ = self.residual_and_jacobian(theta, h, with_p=False)
+        cost = float(res @ res)
+        for _ in range(iterations):
+            step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
+            for _ in range(30):
+                trial = theta + step
+                res_t, jac_t, _ = self.residual_and_jacobian(trial, h, with_p=False)
+                cost_t = float(res_t @ res_t)
+                if cost_t <= cost:
+                    break
+                step *= 0.5
+            else:
+                break
+            converged = cost - cost_t <= rtol * cost
+            theta, res, jac, cost = trial, res_t, jac_t, cost_t
+            if converged:
+                break
+        return theta, cost
+
+    def refine(self, theta, h, lower, upper):
+        """Trust-region least squares on ``(theta, p)`` from a start."""
+        nb = self.nb
+        start = np.concatenate([theta, h.vector])
+        start = np.clip(start, lower, upper)
+
+        def split(p):
+            return p[:nb], h.with_vector(np.maximum(p[nb:], lower[nb:]))
+
+        def fun(p):
+            return self.residual_and_jacobian(*split(p))[0]
+
+        def jac(p):
+            return self.residual_and_jacobian(*split(p))[1]
+
+        sol = least_squares(fun, start, jac=jac, bounds=(lower, upper), method='trf',
+                            x_scale='jac', xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=200)
+        return split(sol.x)
+
+
+def _peak_of(x):
+    return float(np.max(np.abs(x))) if x.size else 0.0
+
+
+def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.6, 60.0),
+              margin=DOMAIN_MARGIN):
+    """
+    Control-relevant fit of one model class (eq. 10-11 for any basis and h).
+
+    Parameters
+    ----------
+    sp : wirebonder_ff.core.sensitivity.ProcessSensitivity
+        The model SP_hat.
+    f_target : numpy.ndarray
+        f_NOILC [A], shape ``(N,)``.
+    r : numpy.ndarray
+        Reference of the trials f_NOILC was learned on [m].
+    spec : ModelSpec or str
+        The model class (a :func:`parse_candidate` string is accepted).
+    weights : numpy.ndarray, optional
+        Weights (0 or 1) of the filtered residual's samples, shape ``(N,)``;
+        cross-validation leaves a move out with zeros. Default all ones.
+    grid_points : int
+        Number of phi values in the global search (atanh, algebraic).
+    phi_range : tuple of float
+        Range of phi relative to ``max |f_NOILC|``.
+    margin : float
+        Domain guard margin.
+
+    Returns
+    -------
+    ModelFit
+        The optimum. For ``[velocity, acceleration]`` with ``atanh`` and no
+        weights this is :func:`~wirebonder_ff.core.wiener.fit_wiener`'s
+        optimum (the same algorithm, the same grid, the same refine).
+
+    """
+    t0 = time.perf_counter()
+    spec = parse_candidate(spec) if isinstance(spec, str) else spec
+    f_target, r = _validate_fit_data(sp, f_target, r)
+    if grid_points < 2:
+        raise ValueError('grid_points must be >= 2')
+    if weights is not None:
+        weights = np.asarray(weights, dtype=float)
+        if weights.shape != r.shape or not np.all(np.isfinite(weights)) \
+                or np.any(weights < 0.0) or not np.any(weights):
+            raise ValueError('weights must be finite, >= 0, not all zero, one per sample')
+    basis = feedforward_basis(r, sp.sample_time, spec.bases, spec.coulomb_velocity)
+    prob = _ModelProblem(sp, f_target, basis, margin, weights)
+    nb = len(basis)
+    # Linear start: exact least squares.
+    _, jac_lin, _ = prob.residual_and_jacobian(np.zeros(nb), make_nonlinearity('identity'))
+    theta_lin, *_ = np.linalg.lstsq(-jac_lin, prob.target, rcond=None)
+    identity = make_nonlinearity('identity')
+    res_lin = prob.residual_and_jacobian(theta_lin, identity)[0]
+    best = (float(res_lin @ res_lin), theta_lin, identity)
+    grid = {}
+    if spec.nonlinearity in ('atanh', 'algebraic'):
+        best, grid = _fit_mu_family(prob, spec.nonlinearity, f_target, theta_lin, best,
+                                    grid_points, phi_range)
+    elif spec.nonlinearity == 'monotone':
+        best = _fit_monotone(prob, spec, f_target, r, weights, theta_lin, best, grid_points,
+                             phi_range, margin)
+    cost_scaled, theta, h = best
+    res, jmat, clipped = prob.residual_and_jacobian(theta, h)
+    cost_scaled = float(res @ res)
+    n_res = int(np.count_nonzero(weights)) if weights is not None else r.size
+    dof = max(n_res - jmat.shape[1], 1)
+    std = {}
+    try:
+        cov = np.linalg.inv(jmat.T @ jmat) * cost_scaled / dof
+        std = {'theta': [math.sqrt(max(v, 0.0)) for v in np.diag(cov)[:nb]],
+               **h.natural_std(cov[nb:, nb:])}
+    except np.linalg.LinAlgError:
+        pass
+    energy = float(prob.target @ prob.target)
+    fit = ModelFit(spec=spec, theta=np.asarray(theta, dtype=float), nonlinearity=h,
+                   cost=cost_scaled / prob.scale ** 2, relative_cost=cost_scaled / energy,
+                   std=std, clipped=clipped, seconds=time.perf_counter() - t0)
+    fit.grid = grid
+    return fit
+
+
+def _fit_mu_family(prob, name, f_target, theta_lin, best, grid_points, phi_range):
+    """Phi grid (warm-started Gauss-Newton on theta), then the refine on (theta, mu)."""
+    family = make_nonlinearity(name)
+    peak = _peak_of(f_target)
+    phis = peak * np.geomspace(phi_range[1], phi_range[0], grid_points)
+    costs = np.empty(grid_points)
+    thetas = np.empty((grid_points, theta_lin.size))
+    theta = theta_lin
+    for i, phi in enumerate(phis):
+        theta, costs[i] = prob.theta_for_h(theta, family.with_vector([1.0 / phi ** 2]))
+        thetas[i] = theta
+    k = int(np.argmin(costs))
+    if best[0] <= costs[k]:
+        start = (best[0], theta_lin, family.with_vector([0.0]))
+    else:
+        start = (float(costs[k]), thetas[k], family.with_vector([1.0 / phis[k] ** 2]))
+    nb = theta_lin.size
+    mu_hi = (1.0 / (0.05 * peak)) ** 2
+    lower = np.concatenate([np.full(nb, -np.inf), [0.0]])
+    upper = np.concatenate([np.full(nb, np.inf), [mu_hi]])
+    theta, h = prob.refine(start[1], start[2], lower, upper)
+    res = prob.residual_and_jacobian(theta, h)[0]
+    cost = float(res @ res)
+    out = (cost, theta, h) if cost <= start[0] else start  # never worse than the search
+    grid = {'phi': phis.tolist(), 'cost': (costs / prob.scale ** 2).tolist()}
+    return out, grid
+
+
+def _fit_monotone(prob, spec, f_target, r, weights, theta_lin, best, grid_points, phi_range,
+                  margin):
+    """Fit from three starts: the identity and the atanh and algebraic fits on the knots."""
+    starts = [(theta_lin, 0.0, 'identity')]
+    for name in ('atanh', 'algebraic'):
+        (_, theta, h), _ = _fit_mu_family(prob, name, f_target, theta_lin, best,
+                                          grid_points, phi_range)
+        starts.append((theta, h.mu, name))
+    # Knots span the data: the largest |x| of the best start (the saturating fits shrink x).
+    peaks = [_peak_of(feedforward_operator(th, prob.basis)) for th, _, _ in starts]
+    peak = max(min(peaks), 1e-12)
+    template = Monotone.spanning(peak * 1.02, spec.knots)
+    lower_q, upper_q = template.bounds
+    nb = theta_lin.size
+    lower = np.concatenate([np.full(nb, -np.inf), lower_q])
+    upper = np.concatenate([np.full(nb, np.inf), upper_q])
+    out = None
+    for theta, mu, name in starts:
+        t = template.knots
+        if name == 'atanh':
+            q = -np.log1p(-np.minimum(mu * t * t, 0.999))
+        elif name == 'algebraic':
+            q = -1.5 * np.log1p(-np.minimum(mu * t * t, 0.999))
+        else:
+            q = np.zeros_like(t)
+        h0 = template.with_vector(np.clip(q, lower_q, upper_q))
+        theta0, _ = prob.theta_for_h(theta, h0)
+        theta1, h1 = prob.refine(theta0, h0, lower, upper)
+        res = prob.residual_and_jacobian(theta1, h1)[0]
+        cost = float(res @ res)
+        if out is None or cost < out[0]:
+            out = (cost, theta1, h1)
+    return out
+
+
+def move_windows(r, rest_tolerance=1e-9):
+    """
+    Sample windows of the moves of a task, one per cross-validation fold.
+
+    A segment is a run of samples where r changes (``|r_k+1 - r_k| >
+    rest_tolerance * max |r|``); consecutive segments of equal length and peak
+    speed (the out and back of one move of a task) form one move. Windows
+    split the rests between moves at their middle and cover the whole trial.
+
+    Parameters
+    ----------
+    r : numpy.ndarray
+        Reference [m].
+    rest_tolerance : float
+        Relative step below which r is at rest.
+
+    Returns
+    -------
+    list of tuple of int
+        ``(start, stop)`` index ranges, in time order.
+
+    """
+    r = np.asarray(r, dtype=float)
+    scale = _peak_of(r) or 1.0
+    steps = np.abs(np.diff(r))
+    moving = np.concatenate([steps > rest_tolerance * scale, [False]])
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], moving.astype(int), [0]])))
+    segments = list(zip(edges[::2], edges[1::2] + 1))  # stop includes the landing sample
+    moves = []
+    i = 0
+    while i < len(segments):
+        a, b = segments[i]
+        if i + 1 < len(segments):
+            c, d = segments[i + 1]
+            same_length = abs((b - a) - (d - c)) <= 1
+            pa, pc = steps[a:b - 1].max(), steps[c:d - 1].max()
+            if same_length and abs(pa - pc) <= 1e-2 * max(pa, pc):
+                moves.append((a, d))
+                i += 2
+                continue
+        moves.append((a, b))
+        i += 1
+    windows = []
+    for j, (a, b) in enumerate(moves):
+        start = 0 if j == 0 else (moves[j - 1][1] + a) // 2
+        stop = r.size if j == len(moves) - 1 else (b + moves[j + 1][0]) // 2
+        windows.append((int(start), int(stop)))
+    return windows
+
+
+@dataclass
+class ModelChoice:
+    """
+    All candidates' fits and the chosen one.
+
+    Attributes
+    ----------
+    fits : dict
+        Name -> :class:`ModelFit` on all the data, each with its ``cv``.
+    best : str
+        Name of the chosen model.
+    folds : list of tuple of int
+        The held-out windows.
+    tie : float
+        The tie tolerance used.
+    criterion : str
+        One line: how ``best`` was chosen.
+
+    """
+
+    fits: dict
+    best: str
+    folds: list
+    tie: float
+    criterion: str
+
+    @property
+    def best_fit(self):
+        """The chosen :class:`ModelFit`."""
+        return self.fits[self.best]
+
+    def as_results(self):
+        """``{'models': {name: {...}}, 'best_model': name, 'model_choice': {...}}``."""
+        return {'models': {k: v.as_dict() for k, v in self.fits.items()},
+                'best_model': self.best,
+                'model_choice': {'criterion': self.criterion, 'tie': self.tie,
+                                 'folds': [list(f) for f in self.folds]}}
+
+
+def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
+                 tie=TIE_TOLERANCE, margin=DOMAIN_MARGIN, progress=None):
+    """
+    Fit every candidate and choose one by cross-validation over the moves.
+
+    Criterion: leave-one-move-out cross-validation of the control-relevant
+    cost. For each fold (one move of the training task, :func:`move_windows`)
+    each candidate is refitted with that move's window removed from the
+    residual, and its cost ``||SP_hat (f_NOILC - f)||^2`` is evaluated on the
+    window it did not see; the sum over the folds, relative to
+    ``||SP_hat f_NOILC||^2``, is the candidate's ``cv_relative``. The fold of
+    the fastest move (highest peak acceleration) tests extrapolation in
+    amplitude, the regime where the models differ most, and is reported on its
+    own (``cv_extrapolation``). The winner is the candidate with the fewest
+    parameters among those within ``(1 + tie)`` of the lowest ``cv_relative``
+    (plus ``1e-12`` absolute, for noise-free data), the lowest cost breaking
+    ties of equal size.
+
+    Why this and not an information criterion: the residual of the fit is a
+    filtered, strongly coloured signal dominated by what the model cannot
+    express, not white noise, so AIC/BIC, which count samples as independent,
+    would reward any extra parameter that lowers the cost by a fraction of a
+    percent. A held-out move costs what a new task would: an extra parameter
+    only wins if it predicts data it was not fitted on, which is the
+    extrapolation the feedforward is for. The tie rule keeps the simpler
+    model when the gain is within what the choice of folds moves the cost.
+
+    Parameters
+    ----------
+    sp : wirebonder_ff.core.sensitivity.ProcessSensitivity
+        The model SP_hat.
+    f_target : numpy.ndarray
+        f_NOILC [A].
+    r : numpy.ndarray
+        Reference of the training task [m].
+    candidates : sequence of ModelSpec or str
+        The model classes (names unique).
+    folds : list of tuple of int, optional
+        Held-out windows ``(start, stop)``; default :func:`move_windows`. At least 2.
+    tie : float
+        Relative tie tolerance, >= 0.
+    margin : float
+        Domain guard margin.
+    progress : callable, optional
+        ``progress(name, fit)`` after each candidate.
+
+    Returns
+    -------
+    ModelChoice
+
+    """
+    f_target, r = _validate_fit_data(sp, f_target, r)
+    specs = [parse_candidate(c) if isinstance(c, str) else c for c in candidates]
+    if not specs:
+        raise ValueError('fit.candidates must not be empty')
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        raise ValueError(f'fit.candidates names {names} must be unique')
+    if not (math.isfinite(tie) and tie >= 0.0):
+        raise ValueError(f'tie = {tie!r} must be finite and >= 0')
+    folds = move_windows(r) if folds is None else [(int(a), int(b)) for a, b in folds]
+    if len(folds) < 2:
+        raise ValueError(f'cross-validation needs at least 2 moves in the training task, '
+                         f'found {len(folds)}')
+    for a, b in folds:
+        if not (0 <= a < b <= r.size):
+            raise ValueError(f'fold ({a}, {b}) is not a window of the {r.size} samples')
+    basis_a = feedforward_basis(r, sp.sample_time, ('acceleration',))[0]
+    peak_acc = [_peak_of(basis_a[a:b]) for a, b in folds]
+    extrapolation = int(np.argmax(peak_acc))
+    target = sp.apply(f_target)
+    energy = float(target @ target)
+    fits = {}
+    for spec in specs:
+        fit = fit_model(sp, f_target, r, spec, margin=margin)
+        held = []
+        fold_theta = []
+        for a, b in folds:
+            w = np.ones(r.size)
+            w[a:b] = 0.0
+            part = fit_model(sp, f_target, r, spec, weights=w, margin=margin)
+            f, _ = part.feedforward(r, sp.sample_time, margin)
+            res = (target - sp.apply(f))[a:b]
+            held.append(float(res @ res))
+            fold_theta.append(part.theta.tolist())
+        fold_theta = np.array(fold_theta)
+        mean = np.mean(fold_theta, axis=0)
+        spread = [float((np.max(c) - np.min(c)) / abs(m)) if m else math.inf
+                  for c, m in zip(fold_theta.T, mean)]
+        fit.cv = {'cost': float(sum(held)), 'relative': float(sum(held)) / energy,
+                  'fold_costs': held, 'extrapolation_fold': extrapolation,
+                  'extrapolation_relative': held[extrapolation] / energy,
+                  'theta_spread': spread}
+        fits[spec.name] = fit
+        if progress is not None:
+            progress(spec.name, fit)
+    best_cv = min(f.cv['relative'] for f in fits.values())
+    bound = (1.0 + tie) * best_cv + 1e-12
+    tied = [k for k, f in fits.items() if f.cv['relative'] <= bound]
+    best = min(tied, key=lambda k: (fits[k].n_parameters, fits[k].cv['relative']))
+    criterion = (f'leave-one-move-out cross-validated control-relevant cost over {len(folds)} '
+                 f'moves; fewest parameters within {100.0 * tie:g} % of the lowest')
+    return ModelChoice(fits=fits, best=best, folds=folds, tie=float(tie), criterion=criterion)
