@@ -79,7 +79,7 @@ class ModelSpec:
 
     @property
     def n_parameters(self):
-        """Number of fitted parameters (theta plus those of h)."""
+        """Count the fitted parameters (theta plus those of h)."""
         extra = {'identity': 0, 'atanh': 1, 'algebraic': 1, 'monotone': self.knots}
         return len(self.bases) + extra[self.nonlinearity]
 
@@ -108,11 +108,14 @@ CANDIDATES = {
     'jerk': ModelSpec('jerk', _VA + ('jerk',), 'atanh'),
 }
 
-#: The default ``fit.candidates``: the paper's model, the linear one it replaces, and one
-#: model per deviation of the plant from it (Coulomb friction, a saturation that is not a
-#: tanh) plus the most general one for both at once.
+#: The default ``fit.candidates``: the paper's model, the linear one it replaces, one model
+#: per deviation of the plant from it (Coulomb friction; a saturation that is not a tanh),
+#: both at once, and the learned monotone inverse for a saturation of no known shape. Jerk
+#: and snap (current-loop lag, delay, flexible mode) are not in the default: on the rigid
+#: stage they only fit noise.
 DEFAULT_CANDIDATES = tuple(CANDIDATES[k] for k in
-                           ('paper', 'linear', 'coulomb', 'algebraic', 'coulomb_monotone'))
+                           ('paper', 'linear', 'coulomb', 'algebraic', 'coulomb_algebraic',
+                            'coulomb_monotone'))
 
 
 def parse_candidate(text):
@@ -229,7 +232,7 @@ class ModelFit:
 
     @property
     def n_parameters(self):
-        """Number of fitted parameters."""
+        """Count the fitted parameters."""
         return self.spec.n_parameters
 
     def parameters(self):
@@ -568,7 +571,7 @@ class ModelChoice:
 
     @property
     def best_fit(self):
-        """The chosen :class:`ModelFit`."""
+        """Return the chosen :class:`ModelFit`."""
         return self.fits[self.best]
 
     def as_results(self):

@@ -83,7 +83,7 @@ class Nonlinearity:
 
     @property
     def n_parameters(self):
-        """Number of fitted parameters of h."""
+        """Count the fitted parameters of h."""
         return self.vector.size
 
     def with_vector(self, p):
@@ -342,7 +342,7 @@ class Monotone(Nonlinearity):
 
     @property
     def vector(self):
-        """The log-slopes q."""
+        """Return the log-slopes q (the fit coordinates)."""
         return self.log_slopes.copy()
 
     @property
