@@ -20,7 +20,7 @@ setup(
     ],
     # The ROS 2 Python packages (rclpy, messages) come from the ROS install or, on a
     # machine without one, from requirements.txt; never require them here.
-    install_requires=['setuptools', 'numpy', 'scipy', 'matplotlib', 'PyYAML'],
+    install_requires=['setuptools', 'numpy', 'scipy', 'matplotlib', 'PyYAML', 'rosbags'],
     zip_safe=True,
     maintainer='wirebonder_ff maintainers',
     maintainer_email='maintainer@wirebonder-ff.org',
@@ -35,6 +35,7 @@ setup(
             'bringup = wirebonder_ff.nodes.bringup:main',
             'reproduce = wirebonder_ff.reproduce:main',
             'benchmarks = wirebonder_ff.benchmarks:main',
+            'learn = wirebonder_ff.learn:main',
         ],
     },
 )

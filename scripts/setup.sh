@@ -67,7 +67,7 @@ if [ "${pkg_type}" != "(ros.ament_python)" ]; then
 fi
 
 exe_dir=install/wirebonder_ff/lib/wirebonder_ff
-for exe in plant_simulator controller ilc_learner bringup reproduce benchmarks; do
+for exe in plant_simulator controller ilc_learner bringup reproduce benchmarks learn; do
     if [ ! -x "${exe_dir}/${exe}" ]; then
         say "missing executable ${exe_dir}/${exe}"
         exit 1

@@ -17,7 +17,9 @@ Steps of :func:`run_experiment`:
 6. extrapolation: one trial per unseen reference with each fitted feedforward.
 
 It writes ``results.json``, ``signals.npz`` (the Fig. 4 signals), the four
-figures of :mod:`wirebonder_ff.figures` and ``report.md`` to the output directory.
+figures of :mod:`wirebonder_ff.figures` and ``report.md`` to the output directory,
+every trial as a rosbag2 in ``trials_bag/`` (:mod:`wirebonder_ff.recording`) and
+the training-task fit as ``learned_params.yaml`` (:mod:`wirebonder_ff.learned_params`).
 
 Driver protocol
 ---------------
@@ -75,6 +77,8 @@ from .core.sensitivity import ProcessSensitivity
 from .core.simulation import FeedforwardSpec
 from .core.wiener import cost_landscape, feedforward_basis
 from .figures import FIGURES, make_figures
+from .learned_params import FILE_NAME, write_fit_params
+from .recording import record_driver, TrialBagWriter
 
 __all__ = ['OfflineDriver', 'noise_floor_rms', 'run_experiment', 'target_rows',
            'write_results', 'write_report', 'main']
@@ -84,6 +88,8 @@ FLOOR_FACTOR = 1.5
 FLOOR_TRIALS = 10
 #: Seed offset of the plant that measures the noise floor (independent noise).
 FLOOR_SEED_OFFSET = 1000
+#: Every trial of the run, as a rosbag2 (MCAP) in the output (wirebonder_ff.recording).
+TRIALS_BAG = 'trials_bag'
 #: Landscape ranges relative to the optimum: phi (log spaced) and theta2.
 LANDSCAPE_PHI = (0.5, 3.0)
 LANDSCAPE_THETA2 = (0.9, 1.1)
@@ -644,9 +650,16 @@ def _run(args, config, output, progress):
     """Run the experiment with the chosen driver and write every output."""
     driver = _make_driver(args, config, progress)
     try:
-        results = run_experiment(config, driver, progress, config_path=args.config)
+        with TrialBagWriter(output / TRIALS_BAG, config.plant.sample_time,
+                            overwrite=True) as bag:
+            detach = record_driver(driver, bag)
+            try:
+                results = run_experiment(config, driver, progress, config_path=args.config)
+            finally:
+                detach()
     finally:
         driver.close()
+    write_fit_params(output / FILE_NAME, results['wiener_fit'])
     write_results(results, output)
     make_figures(results, results['signals'], output)
     write_report(results, output)

@@ -144,6 +144,10 @@ PARAMETERS = {
         _p('state_dir', '', 'directory of the persisted learned state; empty = '
            '~/.ros/wirebonder_ff/<namespace>/<node name>'),
         _p('controller_name', 'controller', 'the controller node, relative to this namespace'),
+        _p('recording.directory', '', 'record the trials of every learning call as a new '
+           'rosbag2 (MCAP) in this directory; empty = off'),
+        _p('recording.servo_streams', False, 'also record the encoder and current_command '
+           'streams of the trials (reconstructed from the trial records)'),
     ),
     'reproduce': (
         _p('flexibility.distances',

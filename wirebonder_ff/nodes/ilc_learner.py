@@ -48,6 +48,8 @@ from ..core.config import gains_from
 from ..core.learning import FeedforwardLearner, LearningError
 from ..core.persistence import clear_state, load_state, move_aside, save_state, StateError
 from ..core.plant import PlantParameters
+from ..learned_params import controller_key, FILE_NAME, write_learned_params
+from ..recording import recorded
 
 __all__ = ['ControllerBackend', 'IlcLearnerNode', 'main']
 
@@ -355,7 +357,8 @@ class IlcLearnerNode(Node):
             self._save_state()
 
         try:
-            rms = self.learner.run_ilc(self.backend, trials, progress=progress)
+            with self._recorded('run_ilc') as backend:
+                rms = self.learner.run_ilc(backend, trials, progress=progress)
         finally:
             self._save_state()
         for event in self.learner.events:
@@ -371,6 +374,7 @@ class IlcLearnerNode(Node):
         self.backend.refresh()
         fit = self.learner.fit(self.backend.sample_time, self.backend.gains)
         self._save_state()
+        self._write_learned_params('wiener', fit.theta, fit.phi)
         self.backend.set_parameters({'feedforward.mode': 'wiener',
                                      'feedforward.theta': [float(v) for v in fit.theta],
                                      'feedforward.phi': float(fit.phi)})
@@ -390,8 +394,10 @@ class IlcLearnerNode(Node):
             self._progress('run_ilc_bf', trial=j + 1, of=trials, rms_error=rec.rms_error,
                            theta=[float(t) for t in theta])
 
-        result = self.learner.run_ilc_bf(self.backend, trials, mode, progress=progress)
+        with self._recorded('run_ilc_bf') as backend:
+            result = self.learner.run_ilc_bf(backend, trials, mode, progress=progress)
         self._save_state()
+        self._write_learned_params(mode, result.theta, result.phi)
         ff = {'feedforward.mode': 'wiener' if mode == 'wiener' else 'linear',
               'feedforward.theta': [float(v) for v in result.theta]}
         if mode == 'wiener':
@@ -402,6 +408,24 @@ class IlcLearnerNode(Node):
                 'phi': float(result.phi) if math.isfinite(result.phi) else None,
                 'thetas': result.thetas, 'rms_error': [float(f'{v:.9g}')
                                                        for v in result.rms_error]}
+
+    def _recorded(self, call):
+        """Record the trials of one call as a new bag when recording.directory is set."""
+        return recorded(self.backend, self.values['recording.directory'],
+                        f'{self.get_name()}_{call}', self.values['recording.servo_streams'],
+                        self.get_namespace())
+
+    def _write_learned_params(self, mode, theta, phi):
+        """Write learned_params.yaml (params-file form) next to the state file."""
+        path = self.state_file.parent / FILE_NAME
+        key = controller_key(self.get_namespace(), self.values['controller_name'])
+        try:
+            write_learned_params(path, mode if math.isfinite(phi) else 'linear', theta, phi,
+                                 key)
+            self.get_logger().info(f'learned parameters written to {path} ({key})')
+        except (OSError, ValueError) as err:
+            self.last_error = f'cannot write {path}: {err}'
+            self.get_logger().error(self.last_error)
 
     def _reset(self):
         self.learner.reset()
