@@ -333,7 +333,8 @@ def _record_connection(reader, path, topic):
         wanted = [c for c in conns if c.topic == topic]
     if not wanted:
         shown = ', '.join(f'{t} ({m})' for t, m in sorted(found.items())) or 'none'
-        raise BagError(f'{path}: missing topic {topic or "*/" + RECORD_TOPIC} '
+        raise BagError(f'{path}: missing topic '
+                       f'{topic or "/" + RECORD_TOPIC + " (in any namespace)"} '
                        f'({RECORD_TYPE}); the bag has: {shown}')
     bad = [c for c in wanted if c.msgtype != RECORD_TYPE]
     if bad:
