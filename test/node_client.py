@@ -316,7 +316,7 @@ class NodeClient:
 
         Returns
         -------
-        wirebonder_ff.core.simulation.TrialRecord
+        wirebonder_ff.core.trials.TrialRecord
             The record of the trial the call started.
 
         """
@@ -379,7 +379,7 @@ def assert_records_agree(got, expected, rtol=1e-9, what='trial'):
 
     Parameters
     ----------
-    got, expected : wirebonder_ff.core.simulation.TrialRecord
+    got, expected : wirebonder_ff.core.trials.TrialRecord
         Records from the node set and from the offline core.
     rtol : float
         Allowed ``max|got - expected|`` relative to ``max|expected|`` per row.

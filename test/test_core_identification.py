@@ -22,7 +22,8 @@ from wirebonder_ff.core.identification import (design_excitation, estimate_frf,
 from wirebonder_ff.core.nominal import NominalModel
 from wirebonder_ff.core.plant import HammersteinPlant, PlantParameters
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
-from wirebonder_ff.core.simulation import run_trial, ServoController
+from wirebonder_ff.core.servo import ServoController
+from wirebonder_ff.core.trials import run_trial
 
 CONFIG = config_from_dict({})
 TS = CONFIG.plant.sample_time

@@ -15,8 +15,9 @@ from wirebonder_ff.core.plant import (continuous_model, discrete_model, Hammerst
                                       linear_part, PlantParameters)
 from wirebonder_ff.core.reference import task_reference
 from wirebonder_ff.core.saturation import Saturation
-from wirebonder_ff.core.simulation import compute_feedforward, FeedforwardSpec, \
-    run_trial, ServoController
+from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec
+from wirebonder_ff.core.servo import ServoController
+from wirebonder_ff.core.trials import run_trial
 from wirebonder_ff.plant_variants import config_for, VARIANTS
 
 CLEAN = PlantParameters(noise_std=0.0, encoder_resolution=0.0)

@@ -22,7 +22,9 @@ from wirebonder_ff.core.nominal import NominalModel
 from wirebonder_ff.core.plant import HammersteinPlant
 from wirebonder_ff.core.robustness import design_robustness_filter, noilc_contraction
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
-from wirebonder_ff.core.simulation import FeedforwardSpec, run_trial, ServoController
+from wirebonder_ff.core.feedforward import FeedforwardSpec
+from wirebonder_ff.core.servo import ServoController
+from wirebonder_ff.core.trials import run_trial
 
 CONFIG = config_from_dict({})
 TS = CONFIG.plant.sample_time

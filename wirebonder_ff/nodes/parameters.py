@@ -26,7 +26,10 @@ _ALWAYS_READ_ONLY = {
     'plant_simulator': {'mode', 'servo_rate_hz', 'realtime_priority', 'mass',
                         'motor_constant', 'damping', 'i_max', 'noise_std',
                         'encoder_resolution', 'flex_frequency_hz', 'flex_damping', 'seed',
-                        'brake_damping'},
+                        'brake_damping', 'saturation.shape', 'saturation.table_current',
+                        'saturation.table_force', 'friction.coulomb',
+                        'friction.smoothing_velocity', 'force_ripple.amplitude',
+                        'force_ripple.period', 'current_loop.bandwidth_hz', 'delay_samples'},
     'controller': {'mode', 'servo_rate_hz', 'realtime_priority'},
 }
 
