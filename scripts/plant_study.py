@@ -21,11 +21,11 @@ import sys
 import time
 
 import numpy as np
-import yaml
-
 from wirebonder_ff.core.learning import LearningError
+from wirebonder_ff.offline_driver import OfflineDriver
 from wirebonder_ff.plant_variants import config_for, variant, variant_names, VARIANTS
-from wirebonder_ff.reproduce import FLOOR_TRIALS, noise_floor_rms, OfflineDriver
+from wirebonder_ff.reproduce import FLOOR_TRIALS, noise_floor_rms
+import yaml
 
 
 def _relative(value, truth):
@@ -116,9 +116,9 @@ def main(argv=None):
     parser.add_argument('--only', nargs='+', metavar='NAME',
                         help=f'variants to run (default all: {", ".join(variant_names())})')
     parser.add_argument('--trials', type=int, default=None,
-                        help='NOILC trials (default: the config\'s ilc.trials)')
+                        help="NOILC trials (default: the config's ilc.trials)")
     parser.add_argument('--error-limit', type=float, default=None,
-                        help='controller error_limit [m] (default: the config\'s)')
+                        help="controller error_limit [m] (default: the config's)")
     parser.add_argument('--config', type=Path, default=None,
                         help='base configuration YAML (default: the parameter defaults)')
     parser.add_argument('--json', type=Path, default=None, help='also write the rows here')

@@ -156,12 +156,12 @@ def test_default_config_gains_are_the_60_hz_design():
 
 
 @pytest.mark.parametrize('kwargs,match', [
-    (dict(kp=-1.0, ki=0.0, kd=0.0, tau=0.0), 'kp'),
-    (dict(kp=1.0, ki=math.nan, kd=0.0, tau=0.0), 'ki'),
-    (dict(kp=1.0, ki=0.0, kd=-0.1, tau=1e-3), 'kd'),
-    (dict(kp=1.0, ki=0.0, kd=0.0, tau=math.inf), 'tau'),
-    (dict(kp=1.0, ki=0.0, kd=0.1, tau=0.0), 'tau must be > 0'),
-    (dict(kp=0.0, ki=0.0, kd=0.0, tau=1e-3), 'at least one'),
+    ({'kp': -1.0, 'ki': 0.0, 'kd': 0.0, 'tau': 0.0}, 'kp'),
+    ({'kp': 1.0, 'ki': math.nan, 'kd': 0.0, 'tau': 0.0}, 'ki'),
+    ({'kp': 1.0, 'ki': 0.0, 'kd': -0.1, 'tau': 1e-3}, 'kd'),
+    ({'kp': 1.0, 'ki': 0.0, 'kd': 0.0, 'tau': math.inf}, 'tau'),
+    ({'kp': 1.0, 'ki': 0.0, 'kd': 0.1, 'tau': 0.0}, 'tau must be > 0'),
+    ({'kp': 0.0, 'ki': 0.0, 'kd': 0.0, 'tau': 1e-3}, 'at least one'),
 ])
 def test_pid_gains_validation(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -8,7 +8,6 @@ from numpy.testing import assert_allclose
 import pytest
 from scipy.signal import cont2discrete
 
-from oracles import lifted_sp
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedforward_models import (CANDIDATES, choose_model, DEFAULT_CANDIDATES,
                                                    fit_model, model_feedforward, ModelFit,
@@ -22,6 +21,7 @@ from wirebonder_ff.core.reference import (quintic_duration, quintic_profile, tas
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
 from wirebonder_ff.core.wiener import (_JERK_TAPS, _SNAP_TAPS, DOMAIN_MARGIN, feedforward_basis,
                                        feedforward_operator, fit_wiener, wiener_nonlinearity)
+from wirebonder_ff.oracles import lifted_sp
 
 TS = 5e-4
 CONFIG = config_from_dict({})
@@ -534,9 +534,9 @@ UNSEEN = (TaskSpec(distances=(0.005,), accelerations=(40.0,)),
 
 
 @pytest.mark.parametrize('machine,kwargs,expected', [
-    ('coulomb', dict(coulomb=2.0), 'coulomb'),
-    ('algebraic', dict(shape='algebraic', i_max=8.0), 'algebraic'),
-    ('both', dict(coulomb=2.0, shape='algebraic', i_max=8.0), 'coulomb_algebraic'),
+    ('coulomb', {'coulomb': 2.0}, 'coulomb'),
+    ('algebraic', {'shape': 'algebraic', 'i_max': 8.0}, 'algebraic'),
+    ('both', {'coulomb': 2.0, 'shape': 'algebraic', 'i_max': 8.0}, 'coulomb_algebraic'),
 ])
 def test_the_chosen_model_extrapolates_where_the_papers_cannot(machine, kwargs, expected):
     """Fitted and chosen on the training task, judged on references it never saw."""

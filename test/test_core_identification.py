@@ -17,8 +17,8 @@ import pytest
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback
 from wirebonder_ff.core.identification import (design_excitation, estimate_frf,
-                                               fit_nominal_model, identify,
-                                               IdentificationError)
+                                               fit_nominal_model, IdentificationError,
+                                               identify)
 from wirebonder_ff.core.nominal import NominalModel
 from wirebonder_ff.core.plant import HammersteinPlant, PlantParameters
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
@@ -30,13 +30,13 @@ TS = CONFIG.plant.sample_time
 KF_CONFIGURED = 14.6    # the learner's model.motor_constant (the truth is 15 x factor)
 
 PLANTS = {
-    'rigid': dict(),
-    'flex_300_z0.01': dict(flex_frequency_hz=300.0, flex_damping=0.01),
-    'flex_800_z0.05': dict(flex_frequency_hz=800.0, flex_damping=0.05),
-    'heavy_weak_flex_400': dict(mass=0.9 * 1.3, motor_constant=15.0 * 0.7,
-                                flex_frequency_hz=400.0, flex_damping=0.02),
-    'light_strong_flex_600': dict(mass=0.9 * 0.7, motor_constant=15.0 * 1.3,
-                                  flex_frequency_hz=600.0, flex_damping=0.03),
+    'rigid': {},
+    'flex_300_z0.01': {'flex_frequency_hz': 300.0, 'flex_damping': 0.01},
+    'flex_800_z0.05': {'flex_frequency_hz': 800.0, 'flex_damping': 0.05},
+    'heavy_weak_flex_400': {'mass': 0.9 * 1.3, 'motor_constant': 15.0 * 0.7,
+                            'flex_frequency_hz': 400.0, 'flex_damping': 0.02},
+    'light_strong_flex_600': {'mass': 0.9 * 0.7, 'motor_constant': 15.0 * 1.3,
+                              'flex_frequency_hz': 600.0, 'flex_damping': 0.03},
 }
 
 
@@ -132,13 +132,13 @@ def test_refuses_non_finite_and_aborted_records():
 
 
 def test_refuses_low_snr():
-    ex, rec, _ = excitation_record(dict(noise_std=2e-6), periods=3, peak_fraction=0.005)
+    ex, rec, _ = excitation_record({'noise_std': 2e-6}, periods=3, peak_fraction=0.005)
     with pytest.raises(IdentificationError, match='SNR'):
         identify(ex.design, rec, KF_CONFIGURED)
 
 
 def test_refuses_a_mode_at_the_band_edge():
-    ex, rec, _ = excitation_record(dict(flex_frequency_hz=400.0, flex_damping=0.02),
+    ex, rec, _ = excitation_record({'flex_frequency_hz': 400.0, 'flex_damping': 0.02},
                                    band_hz=(5.0, 402.0))
     with pytest.raises(IdentificationError, match='edge'):
         identify(ex.design, rec, KF_CONFIGURED)

@@ -4,11 +4,10 @@ from dataclasses import replace
 import functools
 import math
 
+from fixtures import small_config
 import numpy as np
 from numpy.testing import assert_allclose
 import pytest
-
-from fixtures import small_config
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback
 from wirebonder_ff.core.feedforward import FeedforwardSpec
@@ -134,8 +133,8 @@ def test_basis_ilc_update_is_the_regularised_least_squares_step():
 
 
 @pytest.mark.parametrize('kwargs,match', [
-    (dict(w_relative=-1.0), 'w_relative'), (dict(w_relative=math.inf), 'w_relative'),
-    (dict(gain=0.0), 'gain'), (dict(gain=1.5), 'gain'),
+    ({'w_relative': -1.0}, 'w_relative'), ({'w_relative': math.inf}, 'w_relative'),
+    ({'gain': 0.0}, 'gain'), ({'gain': 1.5}, 'gain'),
 ])
 def test_basis_ilc_validation(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -10,10 +10,9 @@ the ``ilc_learner`` node; these tests fail with the old driver.
 
 import math
 
+from fixtures import small_config
 import numpy as np
 import pytest
-
-from fixtures import small_config
 from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.trials import TrialRecord
 from wirebonder_ff.offline_driver import OfflineDriver

@@ -12,11 +12,10 @@ response and hand-over state).
 from dataclasses import replace
 import functools
 
+from fixtures import noise_floor, shared_learner, small_config, TWO_MOVES
 import numpy as np
 from numpy.testing import assert_allclose
 import pytest
-
-from fixtures import noise_floor, shared_learner, small_config, TWO_MOVES
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedforward import FeedforwardSpec
 from wirebonder_ff.core.learning import FeedforwardLearner
@@ -203,13 +202,13 @@ def test_update_refuses_bad_input(error, feedforward):
 
 
 @pytest.mark.parametrize('kwargs,match', [
-    (dict(wf_relative=0.0), 'wf_relative'),
-    (dict(wf_relative=-1e-3), 'wf_relative'),
-    (dict(wf_relative=np.nan), 'wf_relative'),
-    (dict(wf_relative=np.inf), 'wf_relative'),
-    (dict(wf_relative=1e-2, we=0.0), 'we'),
-    (dict(wf_relative=1e-2, end_samples=-1), 'end_samples'),
-    (dict(wf_relative=1e-2, end_weight=0.5), 'end_weight'),
+    ({'wf_relative': 0.0}, 'wf_relative'),
+    ({'wf_relative': -1e-3}, 'wf_relative'),
+    ({'wf_relative': np.nan}, 'wf_relative'),
+    ({'wf_relative': np.inf}, 'wf_relative'),
+    ({'wf_relative': 1e-2, 'we': 0.0}, 'we'),
+    ({'wf_relative': 1e-2, 'end_samples': -1}, 'end_samples'),
+    ({'wf_relative': 1e-2, 'end_weight': 0.5}, 'end_weight'),
 ])
 def test_solver_refuses_bad_weights(kwargs, match):
     with pytest.raises(ValueError, match=match):

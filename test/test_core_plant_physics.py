@@ -11,11 +11,11 @@ from scipy.signal import dlsim
 
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback
+from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec
 from wirebonder_ff.core.plant import (continuous_model, discrete_model, HammersteinPlant,
                                       linear_part, PlantParameters)
 from wirebonder_ff.core.reference import task_reference
 from wirebonder_ff.core.saturation import Saturation
-from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec
 from wirebonder_ff.core.servo import ServoController
 from wirebonder_ff.core.trials import run_trial
 from wirebonder_ff.plant_variants import config_for, VARIANTS

@@ -6,9 +6,9 @@ import numpy as np
 from numpy.testing import assert_allclose
 import pytest
 
-from wirebonder_ff.core.reference import (homing_reference, QUINTIC_PEAK_ACCELERATION,
-                                          quintic_duration, quintic_profile, task_reference,
-                                          TaskSpec)
+from wirebonder_ff.core.reference import (homing_reference, quintic_duration,
+                                          QUINTIC_PEAK_ACCELERATION, quintic_profile,
+                                          task_reference, TaskSpec)
 
 
 def numeric_derivatives(distance, duration, points=20001):
@@ -92,18 +92,18 @@ def test_task_reference_sample_limit():
 
 
 @pytest.mark.parametrize('kwargs,match', [
-    (dict(distances=(0.01, 0.01), accelerations=(20.0,)), 'equal length'),
-    (dict(distances=(), accelerations=()), 'non-empty'),
-    (dict(distances=(-0.01,), accelerations=(20.0,)), 'task.distances'),
-    (dict(distances=(0.0,), accelerations=(20.0,)), 'task.distances'),
-    (dict(distances=(2.0,), accelerations=(20.0,)), 'task.distances'),
-    (dict(distances=(math.nan,), accelerations=(20.0,)), 'task.distances'),
-    (dict(distances=(0.01,), accelerations=(0.0,)), 'task.accelerations'),
-    (dict(distances=(0.01,), accelerations=(-5.0,)), 'task.accelerations'),
-    (dict(distances=(0.01,), accelerations=(math.inf,)), 'task.accelerations'),
-    (dict(dwell=-0.01), 'task.dwell'),
-    (dict(lead=math.nan), 'task.lead'),
-    (dict(settle=11.0), 'task.settle'),
+    ({'distances': (0.01, 0.01), 'accelerations': (20.0,)}, 'equal length'),
+    ({'distances': (), 'accelerations': ()}, 'non-empty'),
+    ({'distances': (-0.01,), 'accelerations': (20.0,)}, 'task.distances'),
+    ({'distances': (0.0,), 'accelerations': (20.0,)}, 'task.distances'),
+    ({'distances': (2.0,), 'accelerations': (20.0,)}, 'task.distances'),
+    ({'distances': (math.nan,), 'accelerations': (20.0,)}, 'task.distances'),
+    ({'distances': (0.01,), 'accelerations': (0.0,)}, 'task.accelerations'),
+    ({'distances': (0.01,), 'accelerations': (-5.0,)}, 'task.accelerations'),
+    ({'distances': (0.01,), 'accelerations': (math.inf,)}, 'task.accelerations'),
+    ({'dwell': -0.01}, 'task.dwell'),
+    ({'lead': math.nan}, 'task.lead'),
+    ({'settle': 11.0}, 'task.settle'),
 ])
 def test_task_spec_validation(kwargs, match):
     with pytest.raises(ValueError, match=match):

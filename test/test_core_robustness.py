@@ -22,9 +22,8 @@ cases below):
 
 import functools
 
-import pytest
-
 from fixtures import learning_case
+import pytest
 from wirebonder_ff.core.learning import LearningError
 
 pytestmark = pytest.mark.slow
@@ -43,16 +42,16 @@ def cached(kwargs):
 
 HOLDS = {
     'nominal': {},
-    'mass_0.5x': dict(mass=0.5),
-    'motor_constant_1.5x': dict(motor_constant=1.5),
-    'depth_0.2': dict(i_max=24.5),
-    'depth_0.35': dict(i_max=14.0),
-    'depth_0.6': dict(i_max=8.2),
-    'depth_0.02': dict(i_max=200.0),
-    'noise_5e-9': dict(noise_std=5e-9),
-    'noise_1e-7': dict(noise_std=1e-7),
-    'model_mass_-20%': dict(mass_error=-0.2),
-    'model_mass_+20%': dict(mass_error=0.2),
+    'mass_0.5x': {'mass': 0.5},
+    'motor_constant_1.5x': {'motor_constant': 1.5},
+    'depth_0.2': {'i_max': 24.5},
+    'depth_0.35': {'i_max': 14.0},
+    'depth_0.6': {'i_max': 8.2},
+    'depth_0.02': {'i_max': 200.0},
+    'noise_5e-9': {'noise_std': 5e-9},
+    'noise_1e-7': {'noise_std': 1e-7},
+    'model_mass_-20%': {'mass_error': -0.2},
+    'model_mass_+20%': {'mass_error': 0.2},
 }
 
 
@@ -67,7 +66,7 @@ def test_method_holds(name):
 
 
 def test_noise_free_floor_is_the_encoder_resolution():
-    out = cached(dict(noise_std=0.0))
+    out = cached({'noise_std': 0.0})
     assert out['floor'] == 0.0          # at rest without noise the encoder reads 0
     assert out['rms'][-1] <= 5e-9       # one count of the 5 nm encoder
     assert out['phi'] == pytest.approx(1.0, abs=0.03)
@@ -85,7 +84,7 @@ def test_linear_fit_absorbs_the_saturation_into_theta2():
 
 def test_deep_saturation_slows_noilc_but_the_fit_holds():
     """Peak x / i_max = 0.8: local plant gain 1 - 0.8^2 = 0.36 of the model's."""
-    out = cached(dict(i_max=6.1, error_limit=WIDE_LIMIT, guard=False, trials=20))
+    out = cached({'i_max': 6.1, 'error_limit': WIDE_LIMIT, 'guard': False, 'trials': 20})
     assert out['depth'] == pytest.approx(0.8, abs=0.03)
     assert min(out['ratio'][:10]) > 1.5    # the 10-trial bound does not hold here ...
     assert min(out['ratio']) <= 1.5        # ... but NOILC converges (13 trials measured)
@@ -95,7 +94,7 @@ def test_deep_saturation_slows_noilc_but_the_fit_holds():
 
 def test_infeasible_saturation_stalls_noilc_and_biases_the_fit():
     """i_max 4.5 A < the ~4.9 A the 80 m/s^2 move needs: no command can track it."""
-    out = cached(dict(i_max=4.5, error_limit=WIDE_LIMIT))
+    out = cached({'i_max': 4.5, 'error_limit': WIDE_LIMIT})
     assert out['depth'] > 0.98
     assert min(out['ratio']) > 100.0
     assert out['saturated'] > 0 or out['peak_f'] > 12.0   # beyond u_max
@@ -104,7 +103,7 @@ def test_infeasible_saturation_stalls_noilc_and_biases_the_fit():
 
 @pytest.mark.parametrize('i_max', [1e3, 1e4])
 def test_negligible_saturation_makes_phi_unidentifiable(i_max):
-    out = cached(dict(i_max=i_max))
+    out = cached({'i_max': i_max})
     assert out['depth'] < 6e-3
     assert out['ratio'][-1] <= 1.5          # NOILC does not care
     assert out['theta2'] == pytest.approx(1.0, abs=0.01)
@@ -122,7 +121,7 @@ def test_feedback_only_first_trial_beyond_the_error_limit_is_refused():
 
 @pytest.mark.parametrize('mass_error', [-0.3])
 def test_large_model_error_slows_noilc(mass_error):
-    out = cached(dict(mass_error=mass_error, guard=False, trials=15))
+    out = cached({'mass_error': mass_error, 'guard': False, 'trials': 15})
     assert min(out['ratio'][:10]) > 1.5
     assert min(out['ratio']) <= 1.5         # 12 trials measured
     assert out['phi'] == pytest.approx(1.0, abs=0.03)

@@ -9,26 +9,26 @@ to keep NOILC convergent on a plant whose 400 Hz mode the nominal model lacks.
 from dataclasses import replace
 import functools
 
+from fixtures import small_config, TWO_MOVES
 import numpy as np
 import pytest
-
-from oracles import lifted_sp, small_config, TWO_MOVES
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback, pid_transfer_function
+from wirebonder_ff.core.feedforward import FeedforwardSpec
 from wirebonder_ff.core.identification import design_excitation, estimate_frf
-from wirebonder_ff.core.learning import SimulationBackend
 from wirebonder_ff.core.noilc import NoilcSolver
 from wirebonder_ff.core.nominal import NominalModel
 from wirebonder_ff.core.plant import HammersteinPlant
 from wirebonder_ff.core.robustness import design_robustness_filter, noilc_contraction
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
-from wirebonder_ff.core.feedforward import FeedforwardSpec
 from wirebonder_ff.core.servo import ServoController
+from wirebonder_ff.core.simulated_backend import SimulationBackend
 from wirebonder_ff.core.trials import run_trial
+from wirebonder_ff.oracles import lifted_sp
 
 CONFIG = config_from_dict({})
 TS = CONFIG.plant.sample_time
-FLEX = dict(flex_frequency_hz=400.0, flex_damping=0.02)
+FLEX = {'flex_frequency_hz': 400.0, 'flex_damping': 0.02}
 
 
 def test_contraction_factor_equals_the_lifted_iteration():

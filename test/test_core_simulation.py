@@ -204,11 +204,11 @@ def test_compute_feedforward_validation():
 
 
 @pytest.mark.parametrize('kwargs,match', [
-    (dict(mode='magic'), 'feedforward.mode'),
-    (dict(mode='linear', theta=(1.0,)), 'feedforward.theta'),
-    (dict(mode='linear', theta=(1.0, math.nan)), 'feedforward.theta'),
-    (dict(mode='wiener', phi=0.0), 'feedforward.phi'),
-    (dict(mode='wiener', phi=math.inf), 'feedforward.phi'),
+    ({'mode': 'magic'}, 'feedforward.mode'),
+    ({'mode': 'linear', 'theta': (1.0,)}, 'feedforward.theta'),
+    ({'mode': 'linear', 'theta': (1.0, math.nan)}, 'feedforward.theta'),
+    ({'mode': 'wiener', 'phi': 0.0}, 'feedforward.phi'),
+    ({'mode': 'wiener', 'phi': math.inf}, 'feedforward.phi'),
 ])
 def test_feedforward_spec_validation(kwargs, match):
     with pytest.raises(ValueError, match=match):

@@ -14,9 +14,8 @@ from pathlib import Path
 import re
 
 import pytest
-import yaml
-
 from wirebonder_ff.core.config import PARAMETERS
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / 'docs'

@@ -7,7 +7,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 # Explicit paths, so .venv, build/, install/, log/ and results/ are never scanned.
-PATHS = [str(ROOT / p) for p in ('wirebonder_ff', 'test', 'launch', 'setup.py')
+PATHS = [str(ROOT / p) for p in ('wirebonder_ff', 'test', 'launch', 'scripts', 'setup.py')
          if (ROOT / p).exists()]
 
 

@@ -8,8 +8,8 @@ with ``recording.directory`` set records its trials as a bag and writes
 learned_params.yaml after the fit.
 """
 
-import numpy as np
 from node_client import config_dict, node_set, write_config
+import numpy as np
 import pytest
 from ros_harness import ros_context
 from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec

@@ -9,8 +9,8 @@ process) from the install tree; the test sets the controller's feedforward throu
 give the same records (the lockstep plant is deterministic for a seed).
 """
 
-import numpy as np
 from node_client import assert_records_agree, config_dict, node_set, write_config
+import numpy as np
 import pytest
 from ros_harness import ros_context
 from wirebonder_ff.core.config import config_from_dict, task_from

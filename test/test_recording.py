@@ -9,14 +9,15 @@ import json
 import math
 import subprocess
 
+from fixtures import small_config
 import numpy as np
-from oracles import small_config
 import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
 from wirebonder_ff.core.config import load_config, node_defaults
-from wirebonder_ff.core.learning import FeedforwardLearner, SimulationBackend
 from wirebonder_ff.core.feedforward import FeedforwardSpec
+from wirebonder_ff.core.learning import FeedforwardLearner
+from wirebonder_ff.core.simulated_backend import SimulationBackend
 from wirebonder_ff.core.trials import TrialRecord
 from wirebonder_ff.learn import learn_from_bag, main as learn_main, select_noilc_trial
 from wirebonder_ff.learned_params import (controller_key, read_learned_params,
@@ -199,9 +200,8 @@ def test_params_file_round_trips_exactly(tmp_path):
 def _noilc_bag(tmp_path, trials=5, task=TASK, name='bag'):
     """Run NOILC in memory through a recording backend; return (learner, config, bag)."""
     config = _config(task)
-    v = config['ilc_learner']
-    learner = FeedforwardLearner(config.nominal_model, v['ilc.wf_relative'], v['ilc.we'],
-                                 v['fit.grid_points'], v['ilc_bf.w_relative'])
+    learner = FeedforwardLearner.from_parameters(config['ilc_learner'],
+                                                 config['controller']['servo_rate_hz'])
     backend = SimulationBackend(config)
     with recorded(backend, str(tmp_path / 'bags'), name) as rec_backend:
         learner.run_ilc(rec_backend, trials)

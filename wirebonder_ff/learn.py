@@ -56,10 +56,8 @@ KEEP_BEST_FACTOR = 1.1
 
 def _learner(config):
     """Return the FeedforwardLearner of a configuration's ilc_learner parameters."""
-    v = config['ilc_learner']
-    return FeedforwardLearner(config.nominal_model, v['ilc.wf_relative'], v['ilc.we'],
-                              v['fit.grid_points'], v['ilc_bf.w_relative'],
-                              v['ilc.max_bad_fraction'], v['ilc.divergence_factor'])
+    return FeedforwardLearner.from_parameters(config['ilc_learner'],
+                                              config['controller']['servo_rate_hz'])
 
 
 def trial_kind(meta):

@@ -9,8 +9,8 @@ parameters from it (descriptors with ranges) and validate changes with
 :func:`load_config`, so a value the nodes refuse is refused offline too.
 """
 
-import math
 from dataclasses import dataclass
+import math
 
 import yaml
 

@@ -7,8 +7,8 @@ transposed on Python floats, so one update allocates nothing. The same
 coefficients give the controller model used for the sensitivities.
 """
 
-import math
 from dataclasses import dataclass
+import math
 
 import numpy as np
 from scipy.signal import cont2discrete

@@ -19,9 +19,9 @@ of the training task, with a tie rule for the number of parameters; see its
 docstring for why.
 """
 
+from dataclasses import dataclass, field
 import math
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares

@@ -19,8 +19,8 @@ runner applies ``h`` (e.g. with
 only needs ``SP_hat Psi``.
 """
 
-import math
 from dataclasses import dataclass, field
+import math
 
 import numpy as np
 

@@ -35,8 +35,8 @@ stages (see :class:`HammersteinPlant`).
 """
 
 import dataclasses
-import math
 from dataclasses import dataclass
+import math
 
 import numpy as np
 from scipy.linalg import expm

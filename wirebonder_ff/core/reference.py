@@ -10,10 +10,10 @@ by a longer settle, so a trial ends where it starts, at rest, and the next trial
 starts from the same state (the feedback loop, integrator included, settles).
 """
 
+from dataclasses import dataclass, field
 import hashlib
 import json
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 

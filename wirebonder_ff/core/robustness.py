@@ -217,9 +217,9 @@ def design_robustness_filter(frf, model, gains, wf_relative, k_std=3.0, margin=0
     required = float(max(np.max(np.abs(sph) * delta / (1.0 - margin) - np.abs(sph) ** 2), 0.0)
                      / sp_hat_op.gain_scale ** 2)
     plain = 1.0 - float(np.max(rho_wc))
-    common = dict(frequencies=freqs, rho=rho, rho_worst=rho_wc, wf_relative=float(wf_relative),
-                  required_wf_relative=required, sample_time=ts, order=int(order),
-                  margin_without_filter=plain)
+    common = {'frequencies': freqs, 'rho': rho, 'rho_worst': rho_wc,
+              'wf_relative': float(wf_relative), 'required_wf_relative': required,
+              'sample_time': ts, 'order': int(order), 'margin_without_filter': plain}
     if plain >= margin:
         return RobustnessFilter(cutoff_hz=None, sos=None, margin=plain,
                                 q_gain=np.ones(freqs.size), **common)

@@ -28,9 +28,9 @@ linear feedforward), in which the cost is smooth up to and including the
 linear limit.
 """
 
+from dataclasses import dataclass, field
 import math
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares

@@ -45,8 +45,8 @@ from .parameters import check_overrides, declare_from_table, ParameterGuard
 from ..core.learning import FeedforwardLearner, LearningError
 from ..core.persistence import clear_state, load_state, move_aside, save_state, StateError
 from ..learned_params import controller_key, FILE_NAME, write_learned_params
-from ..recording import recorded
 from ..processes import ILC_LEARNER
+from ..recording import recorded
 
 __all__ = ['IlcLearnerNode', 'main']
 

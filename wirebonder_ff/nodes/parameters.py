@@ -17,7 +17,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 ParameterType, SetParametersResult)
 from rclpy.parameter import Parameter, parameter_value_to_python
 
-from ..core.config import PARAMETERS, check_value
+from ..core.config import check_value, PARAMETERS
 
 __all__ = ['declare_from_table', 'parameter_values', 'ParameterGuard', 'check_overrides',
            'parameter_message', 'parameter_value']
@@ -86,7 +86,7 @@ def declare_from_table(node, table):
 
 def _plain(value):
     if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
-        return [v for v in value]
+        return list(value)
     return value
 
 
