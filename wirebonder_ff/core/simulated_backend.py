@@ -10,6 +10,7 @@ runs, built from the same parameters; it is the backend of
 """
 
 from .config import servo_from
+from .feedforward import FeedforwardSpec
 from .plant import HammersteinPlant
 from .reference import task_reference
 from .trials import ClosedLoop
@@ -46,4 +47,26 @@ class SimulationBackend:
         """Run one trial of the current task with feedforward ``spec``."""
         rec = self.loop.run(self.reference, spec)
         rec.meta['task_id'] = self.task.task_id
+        return rec
+
+    def run_excitation(self, reference, feedforward):
+        """
+        Run one excitation trial: a given reference and feedforward, not the task's.
+
+        Parameters
+        ----------
+        reference, feedforward : numpy.ndarray
+            r [m] and f [A], shape ``(N,)``, finite (e.g. from
+            :func:`~wirebonder_ff.core.identification.design_excitation`).
+
+        Returns
+        -------
+        wirebonder_ff.core.trials.TrialRecord
+            The trial; ``meta['excitation']`` is True. The task of the next
+            :meth:`run` is unchanged.
+
+        """
+        spec = FeedforwardSpec(mode='ilc', signal=tuple(float(v) for v in feedforward))
+        rec = self.loop.run(reference, spec)
+        rec.meta['excitation'] = True
         return rec
