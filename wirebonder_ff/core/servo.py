@@ -131,6 +131,7 @@ class ServoController:
         self.previous_measurement = 0.0
         self._home = []
         self._home_k = 0
+        self._coasting = False
 
     def continue_from(self, previous):
         """
@@ -293,6 +294,10 @@ class ServoController:
         if not math.isfinite(y):
             return self._step_reject()
         self.previous_measurement, self.last_measurement = self.last_measurement, y
+        if self._coasting:  # after coast(): catch the stage where it is (bumpless)
+            self._coasting = False
+            self.hold_position = y
+            self.feedback.reset()
         phase = self.phase
         if phase is ServoPhase.TRACK:
             return self._step_track(y)
@@ -390,6 +395,38 @@ class ServoController:
             self._ramp = 0
             self.last_command = 0.0
             self.hold_position = self.last_measurement
+
+    def abort(self, reason):
+        """End the running trial now for ``reason``: the command ramps to zero."""
+        if self.active and not self._meta.get('aborted'):
+            self._meta['abort_reason'] = reason
+            self._home_k = len(self._home)
+            self._abort(self.last_command)
+
+    def coast(self):
+        """
+        Answer a sample without using its reading (its source is in doubt).
+
+        The command ramps to zero (over ``ramp_samples`` answered samples, or
+        finishes the abort ramp under way) and stays at zero; the next
+        :meth:`step` catches the stage where it is then (bumpless).
+
+        Returns
+        -------
+        float
+            Command [A].
+
+        """
+        if self._ramp == 0 and not self._coasting and self.last_command != 0.0:
+            self._ramp, self._ramp_from = self.ramp_samples, self.last_command
+        self._coasting = True
+        u = 0.0
+        if self._ramp > 0:
+            self._ramp -= 1
+            u = self._ramp_from * self._ramp / self.ramp_samples
+        self.last_command = u
+        self.feedback.reset()
+        return u
 
     def _abort(self, u):
         self._meta.setdefault('abort_reason', 'tracking error beyond error_limit')

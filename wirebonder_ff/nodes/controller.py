@@ -36,6 +36,7 @@ from ..core.config import gains_from, servo_from, task_from
 from ..core.feedforward import compute_feedforward, FeedforwardSpec
 from ..core.loop_statistics import LoopStatistics
 from ..core.reference import task_reference
+from ..core.servo_sources import discontinuous, SourceGuard
 from ..processes import CONTROLLER
 
 __all__ = ['ControllerNode', 'trial_inputs', 'main']
@@ -111,6 +112,9 @@ class ControllerNode(Node):
         self.pending = None  # newest unanswered encoder sample (lockstep, idle)
         self._check_applied = None  # (stamp_ns, u) of the last recorded sample
         self.out_of_order = 0
+        self.dropped_rejected = 0  # rejected samples that were not the plant's next one
+        self.sources = SourceGuard({'encoder': 1, 'current_command': 1}, 'encoder')
+        self.source_fault = ''  # why the servo topics are in doubt ('' = they are fine)
         self.clipped_total = 0
         self.stats = LoopStatistics()
         self._records = []
@@ -163,6 +167,9 @@ class ControllerNode(Node):
         if self.servo.active:
             return yaml_reply(response, False, error='a trial is running',
                               trial_id=self.trial_id)
+        self._check_sources()
+        if self.source_fault:
+            return yaml_reply(response, False, error=f'servo topic fault: {self.source_fault}')
         values = dict(self.values)  # the snapshot this trial runs with
         try:
             task, r, f, clipped = trial_inputs(values, self.sample_time)
@@ -195,6 +202,14 @@ class ControllerNode(Node):
         too late, realtime) is counted late (``meta['late']``).
         """
         t_ns = stamp_to_ns(msg.header.stamp)
+        y = msg.position[0] if len(msg.position) else math.nan
+        if not math.isfinite(y) and not self._plant_sample(t_ns):
+            # Rejected and not the sample the plant is due to send: whoever sent it,
+            # it moves neither the plant's time (last_stamp, pending) nor a trial.
+            self.dropped_rejected += 1
+            return
+        if discontinuous(self.last_stamp, t_ns) and self._stamp_jump(t_ns):
+            return
         check = self._check_applied
         if check is not None and t_ns == check[0] + self.period_ns:
             self._check_applied = None
@@ -221,11 +236,14 @@ class ControllerNode(Node):
             self.pending = msg  # time stands still until the next trial
             self.last_stamp = t_ns - 1
             return
-        y = msg.position[0] if len(msg.position) else math.nan
         in_trial = servo.active
         recording = servo.recording
         k = servo.sample_in_trial
-        u = servo.step(y)
+        if self.source_fault or (self.mode == 'realtime' and
+                                 not self.sources.settled(self._last_sample_time)):
+            u = servo.coast()  # the reading may not be the plant's: hold safe
+        else:
+            u = servo.step(y)
         self._publish_command(t_ns, u)
         if recording:
             self._check_applied = (t_ns, u)  # did the plant apply it? (next sample)
@@ -235,6 +253,54 @@ class ControllerNode(Node):
                 self._monitor_sample(k)
             if not servo.active:
                 self._finish_trial()
+
+    def _plant_sample(self, t_ns):
+        """Tell whether ``t_ns`` is the stamp the plant sends next in a trial (or again)."""
+        if t_ns == self.last_answered:
+            return True
+        return self.servo.active and self.last_stamp >= 0 and \
+            t_ns == self.last_stamp + self.period_ns
+
+    def _stamp_jump(self, t_ns):
+        """
+        Handle a stamp that does not continue the plant's sequence; True: drop the sample.
+
+        Idle, it is followed (a restarted plant); two within the guard's window are
+        interleaved sources. In a trial it is never followed: the trial is aborted.
+        """
+        self.sources.discontinuity(time.monotonic())
+        if not self.servo.active:
+            self._update_fault()
+            return False
+        self._abort_for(f'encoder stamp jumped from {self.last_stamp * 1e-9:.6f} s to '
+                        f'{t_ns * 1e-9:.6f} s during the trial: another source on encoder?')
+        return True
+
+    def _abort_for(self, reason):
+        """Abort the running trial for ``reason`` (the command ramps to zero)."""
+        if self.servo.recording or self.servo.homing_active:
+            self.servo.abort(reason)
+            self.get_logger().error(f'trial {self.trial_id} aborted: {reason}')
+
+    def _check_sources(self):
+        """Count the publishers of the servo topics (slow timer, never per sample)."""
+        sources = self.sources
+        sources.publishers('encoder', self.count_publishers(self._encoder_sub.topic_name))
+        sources.publishers('current_command',
+                           self.count_publishers(self.command_pub.topic_name))
+        self._update_fault()
+
+    def _update_fault(self):
+        """Log and act when the servo topic fault changes."""
+        reason = self.sources.reason(time.monotonic())
+        if reason and reason != self.source_fault:
+            self.get_logger().error(f'servo topic fault: {reason}; trials refused, the '
+                                    'command ramped to zero and held there')
+        elif self.source_fault and not reason:
+            self.get_logger().info('servo topics have one source again: trials allowed')
+        self.source_fault = reason
+        if reason and self.servo.active:
+            self._abort_for(f'servo topic fault: {reason}')
 
     def _poll(self):
         """Take and answer waiting encoder samples (realtime); True if any."""
@@ -247,7 +313,8 @@ class ControllerNode(Node):
         return True
 
     def _watchdog(self):
-        """Abort a trial whose encoder samples stopped coming (plant gone or stalled)."""
+        """Check the servo topics' sources; abort a trial whose samples stopped coming."""
+        self._check_sources()
         if not self.servo.active:
             return
         silent = time.monotonic() - self._last_sample_time
@@ -296,15 +363,21 @@ class ControllerNode(Node):
     def _publish_diagnostics(self):
         s = self.stats.summary(self.sample_time)
         level, message = DiagnosticStatus.OK, 'ok'
-        rejected = self.servo.rejected_total
+        rejected = self.servo.rejected_total + self.dropped_rejected
         if rejected or self.out_of_order:
             level, message = DiagnosticStatus.WARN, 'rejected or out-of-order encoder samples'
         if self.trials_aborted:
             level, message = DiagnosticStatus.ERROR, 'a trial was aborted (error limit)'
+        if self.source_fault:
+            level, message = DiagnosticStatus.ERROR, f'servo topic fault: {self.source_fault}'
         values = dict(mode=self.mode, scheduling=self.scheduling,
                       trials=self.trial_id, trial_active=self.servo.active,
                       aborted_trials=self.trials_aborted, rejected_samples=rejected,
                       out_of_order_samples=self.out_of_order,
+                      servo_topic_fault=self.source_fault,
+                      encoder_publishers=self.sources.counts['encoder'],
+                      command_publishers=self.sources.counts['current_command'],
+                      stamp_discontinuities=self.sources.discontinuities,
                       clipped_feedforward_samples=self.clipped_total,
                       feedforward=self.values['feedforward.mode'], **s)
         publish_status(self, self.diag_pub, 'servo loop', level, message, values)

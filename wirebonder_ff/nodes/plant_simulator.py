@@ -72,6 +72,8 @@ class PlantSimulatorNode(Node):
         self.command_timeouts = 0
         self._timed_out = None
         self.nonfinite_commands = 0
+        self.foreign_commands = 0  # realtime: stamps that answer none of our recent samples
+        self.command_publishers = 0
         self.stats = LoopStatistics()
         self._latest = None  # (stamp_ns, u, arrival monotonic) of the newest command
         self._applied = 0.0  # command applied over the last sample interval [A]
@@ -129,7 +131,9 @@ class PlantSimulatorNode(Node):
     def _on_command(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
         if self.mode == 'realtime':  # the executor took it between deadlines: hold it
-            self._latest = (t_ns, self._command_value(msg), time.monotonic(), time.time_ns())
+            if self._ours(t_ns):
+                self._latest = (t_ns, self._command_value(msg), time.monotonic(),
+                                time.time_ns())
             return
         expected = self.plant.sample * self.period_ns
         if t_ns != expected:
@@ -164,8 +168,9 @@ class PlantSimulatorNode(Node):
         got = take_with_info(self._command_sub)
         while got is not None:  # the newest command (best effort, depth 1: usually one)
             msg, info = got
-            self._latest = (stamp_to_ns(msg.header.stamp), self._command_value(msg), now,
-                            info['received_timestamp'])
+            t_ns = stamp_to_ns(msg.header.stamp)
+            if self._ours(t_ns):
+                self._latest = (t_ns, self._command_value(msg), now, info['received_timestamp'])
             got = take_with_info(self._command_sub)
         period = self.period
         deadline = self._next_deadline
@@ -196,6 +201,19 @@ class PlantSimulatorNode(Node):
             self._next_deadline = now + period
         return True
 
+    def _ours(self, t_ns):
+        """
+        Tell whether a command answers one of the last 100 samples (realtime).
+
+        A command stamped otherwise (another publisher on ``current_command``: a
+        test tool, a replayed bag) is counted and never applied.
+        """
+        back = self.plant.sample * self.period_ns - t_ns
+        if 0 <= back <= 100 * self.period_ns and back % self.period_ns == 0:
+            return True
+        self.foreign_commands += 1
+        return False
+
     # -- diagnostics ----------------------------------------------------------------
     def _publish_diagnostics(self):
         s = self.stats.summary(self.period)
@@ -206,12 +224,19 @@ class PlantSimulatorNode(Node):
             level, message = DiagnosticStatus.WARN, 'more than 0.5 % late or missed samples'
         if self.plant.nonfinite_commands or self.nonfinite_commands:
             level, message = DiagnosticStatus.WARN, 'non-finite commands treated as zero'
+        self.command_publishers = self.count_publishers(self._command_sub.topic_name)
+        if self.command_publishers > 1:
+            level = DiagnosticStatus.ERROR
+            message = (f'servo topic fault: {self.command_publishers} publishers on '
+                       'current_command (1 allowed)')
         values = dict(mode=self.mode, scheduling=self.scheduling, sample=self.plant.sample,
                       late_samples=self.late_samples, deadline_misses=self.overruns,
                       missed_samples=self.missed, miss_fraction=self.missed / samples,
                       command_timeouts=self.command_timeouts,
                       stale_commands=self.stale_commands,
-                      nonfinite_commands=self.nonfinite_commands, **s)
+                      nonfinite_commands=self.nonfinite_commands,
+                      command_publishers=self.command_publishers,
+                      foreign_commands=self.foreign_commands, **s)
         publish_status(self, self.diag_pub, 'servo loop', level, message, values)
 
     def close(self):
