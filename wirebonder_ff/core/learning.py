@@ -26,6 +26,7 @@ from .feedforward import FeedforwardSpec
 from .ilc_bf import IlcBfResult, run_ilc_bf
 from .noilc import NoilcSolver
 from .sensitivity import ProcessSensitivity
+from .state_context import learning_context
 from .wiener import fit_linear, fit_wiener, WienerFit
 
 __all__ = ['LearningError', 'FeedforwardLearner']
@@ -155,6 +156,10 @@ class FeedforwardLearner:
         self.wiener = None
         self.linear = None
         self.ilc_bf = {}
+        self.learned_under = None  # servo rate, model, feedback of the learning (a dict)
+
+    def _learning_under(self, backend_sample_time, gains):
+        self.learned_under = learning_context(self.nominal_model, backend_sample_time, gains)
 
     def state(self):
         """
@@ -175,6 +180,9 @@ class FeedforwardLearner:
                                  'rms_error': r.rms_error,
                                  'phi': r.phi if math.isfinite(r.phi) else None}
                              for m, r in self.ilc_bf.items()}}
+        if self.learned_under is not None:
+            header['learned_under'] = dict(self.learned_under, **(
+                {'task': self.task_id} if self.task_id is not None else {}))
         return arrays, header
 
     def restore(self, arrays, header):
@@ -197,6 +205,9 @@ class FeedforwardLearner:
         self.feedforward = arrays.get('feedforward')
         self.next_feedforward = arrays.get('next_feedforward')
         self.task_id = header.get('task_id')
+        self.learned_under = header.get('learned_under')
+        if self.learned_under is not None and not isinstance(self.learned_under, dict):
+            raise ValueError('state: learned_under is not a mapping')
         self.noilc_rms = [float(v) for v in header.get('noilc_rms', [])]
         if header.get('wiener'):
             self.wiener = WienerFit.from_dict(header['wiener'])
@@ -258,6 +269,7 @@ class FeedforwardLearner:
 
         """
         sp, solver = self.model(backend.sample_time, backend.gains, backend.settle_samples)
+        self._learning_under(backend.sample_time, backend.gains)
         run = _NoilcRun(sp=sp, solver=solver, f=self.next_feedforward if keep else None,
                         prior=list(self.noilc_rms) if keep else [], keep=keep,
                         progress=progress)
@@ -364,6 +376,7 @@ class FeedforwardLearner:
         if self.feedforward is None:
             raise LearningError('no NOILC result to fit: call run_ilc first')
         sp = self.process_sensitivity(backend_sample_time, gains)
+        self._learning_under(backend_sample_time, gains)
         self.linear = fit_linear(sp, self.feedforward, self.reference)
         self.wiener = fit_wiener(sp, self.feedforward, self.reference,
                                  grid_points=self.grid_points)

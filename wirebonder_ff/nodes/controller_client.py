@@ -20,7 +20,7 @@ import yaml
 
 from .messages import record_from_message, record_qos
 from .parameters import parameter_message, parameter_value
-from ..core.config import gains_from
+from ..core.config import gains_from, node_defaults, task_from
 from ..core.learning import LearningError
 
 __all__ = ['call_service', 'ControllerUnavailable', 'ControllerBackend']
@@ -144,6 +144,14 @@ class ControllerBackend:
         self.sample_time = 1.0 / values['servo_rate_hz']
         self.gains = gains_from(values)
         self.settle_samples = int(round(values['task.settle'] / self.sample_time))
+
+    def current_task_id(self):
+        """Return the id of the controller's current task (its ``task.*`` parameters)."""
+        names = [n for n in node_defaults('controller') if n.startswith('task.')]
+        resp = self._call('get_parameters', GetParameters.Request(names=names))
+        if len(resp.values) != len(names):
+            raise ControllerUnavailable('the controller did not return its task')
+        return task_from({n: parameter_value(v) for n, v in zip(names, resp.values)}).task_id
 
     def set_parameters(self, values):
         """Set controller parameters atomically; raise LearningError if refused."""

@@ -44,6 +44,7 @@ from .messages import publish_status, yaml_reply
 from .parameters import check_overrides, declare_from_table, ParameterGuard
 from ..core.learning import FeedforwardLearner, LearningError
 from ..core.persistence import clear_state, load_state, move_aside, save_state, StateError
+from ..core.state_context import check_learned_state
 from ..learned_params import controller_key, FILE_NAME, write_learned_params
 from ..processes import ILC_LEARNER
 from ..recording import recorded
@@ -67,6 +68,9 @@ class IlcLearnerNode(Node):
         self.state = 'idle'
         self.last_error = ''
         self.state_file = self._state_path()
+        self.state_check = []  # what differed from the loaded state's conditions
+        self._state_reported = True
+        self._state_unchecked = False
         self._load_state()
         # Publishers, services (long calls in a reentrant group), diagnostics.
         self.progress_pub = self.create_publisher(String, '~/progress', 10)
@@ -104,11 +108,35 @@ class IlcLearnerNode(Node):
                     f'learned state loaded from {self.state_file}: '
                     f'{len(self.learner.noilc_rms)} NOILC trials, '
                     f'fit {"yes" if self.learner.wiener else "no"}')
+                self._state_unchecked = True  # against the controller at the first call
+                self._note_state_check(check_learned_state(self.learner))
         except Exception as err:  # noqa: B902 - any unreadable state: set aside, start clean
             target = move_aside(self.state_file)
             self.learner.reset()
             self.last_error = f'state file refused and moved to {target}: {err}'
             self.get_logger().error(self.last_error + '; starting clean')
+
+    def _note_state_check(self, lines):
+        """Log what differs from the loaded state's conditions (diagnostics, next reply)."""
+        for line in lines:
+            self.get_logger().warning(f'learned state: {line}')
+        if lines:
+            self.state_check = self.state_check + list(lines)
+            self._state_reported = False
+
+    def _check_state(self):
+        """Compare the loaded state with the controller's rate, feedback and task, once."""
+        if self._state_unchecked:
+            self._state_unchecked = False
+            self._note_state_check(check_learned_state(
+                self.learner, self.backend.sample_time, self.backend.gains,
+                self.backend.current_task_id()))
+
+    def _state_report(self):
+        if self._state_reported:
+            return {}
+        self._state_reported = True
+        return {'state_check': list(self.state_check)}
 
     def _save_state(self):
         try:
@@ -128,6 +156,7 @@ class IlcLearnerNode(Node):
             try:
                 fields = handler()
                 fields['seconds'] = round(time.monotonic() - started, 3)
+                fields.update(self._state_report())
                 self.last_error = ''
                 return yaml_reply(response, True, **fields)
             except Exception as err:  # noqa: B902 - a call must answer, whatever failed
@@ -141,7 +170,8 @@ class IlcLearnerNode(Node):
                 if service == 'run_ilc':
                     extra = {'rms_error': [float(f'{v:.9g}') for v in self.learner.noilc_rms],
                              'events': list(self.learner.events)}
-                return yaml_reply(response, False, error=text, **extra)
+                return yaml_reply(response, False, error=text, **extra,
+                                  **self._state_report())
             finally:
                 self.state = 'idle'
                 self._busy.release()
@@ -155,6 +185,7 @@ class IlcLearnerNode(Node):
 
     def _run_ilc(self):
         self.backend.refresh()
+        self._check_state()
         trials = self.values['ilc.trials']
 
         def progress(j, rec):
@@ -179,6 +210,10 @@ class IlcLearnerNode(Node):
         if self.learner.feedforward is None:
             raise LearningError('no NOILC data yet: call run_ilc first')
         self.backend.refresh()
+        self._check_state()
+        if self.learner.feedforward is None:
+            raise LearningError('the loaded NOILC data does not hold here (see state_check): '
+                                'call run_ilc first')
         fit = self.learner.fit(self.backend.sample_time, self.backend.gains)
         self._save_state()
         self._write_learned_params('wiener', fit.theta, fit.phi)
@@ -192,6 +227,7 @@ class IlcLearnerNode(Node):
 
     def _run_ilc_bf(self):
         self.backend.refresh()
+        self._check_state()
         mode, trials = self.values['ilc_bf.mode'], self.values['ilc_bf.trials']
 
         def progress(j, theta, rec):
@@ -235,6 +271,7 @@ class IlcLearnerNode(Node):
             self.get_logger().error(self.last_error)
 
     def _reset(self):
+        self._state_unchecked = False
         self.learner.reset()
         clear_state(self.state_file)
         return {'reset': True, 'state_file': str(self.state_file)}
@@ -242,12 +279,14 @@ class IlcLearnerNode(Node):
     # -- diagnostics ------------------------------------------------------------------
     def _publish_diagnostics(self):
         lr = self.learner
-        level = DiagnosticStatus.WARN if self.last_error else DiagnosticStatus.OK
+        level = DiagnosticStatus.WARN if self.last_error or not self._state_reported \
+            else DiagnosticStatus.OK
         values = {'state': self.state, 'noilc_trials': len(lr.noilc_rms),
                   'last_rms_error': lr.noilc_rms[-1] if lr.noilc_rms else '',
                   'fitted': lr.wiener is not None,
                   'phi': lr.wiener.phi if lr.wiener is not None else '',
-                  'bad_records': self.backend.bad_records, 'last_error': self.last_error}
+                  'bad_records': self.backend.bad_records, 'last_error': self.last_error,
+                  'state_check': '; '.join(self.state_check)}
         publish_status(self, self.diag_pub, 'learning', level, self.last_error or self.state,
                        values)
 
