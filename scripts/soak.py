@@ -21,12 +21,25 @@ root, after ``bash scripts/setup.sh``::
 
     .venv/bin/python scripts/soak.py                 # default config, task: first move
     .venv/bin/python scripts/soak.py --moves 0       # the whole default task (slow)
+
+``--mode realtime`` runs plant and controller in realtime (``--rate`` Hz; at 1000 Hz with
+feedback designed for 1 kHz as test/test_nodes_realtime.py does) and only run_ilc calls
+(learning between all trials; a failed call is counted, not fatal). ``--stress N``
+starts N busy-looping processes beside the node set (ended by pid). The summary then
+also has the commands seen on ``current_command`` (count, largest |u|, non-finite, the
+longest gap between two [s]), the plant's command timeouts (brake engagements) and the
+trials learned from / not learned from::
+
+    .venv/bin/python scripts/soak.py --mode realtime --trials 100 --ilc-trials 5
+    .venv/bin/python scripts/soak.py --mode realtime --trials 5 --ilc-trials 5 --stress 2
 """
 
 import argparse
 import json
 from pathlib import Path
 import signal
+import subprocess
+import sys
 import tempfile
 import time
 
@@ -51,6 +64,12 @@ def parse_args(argv=None):
     parser.add_argument('--settle', type=float, default=0.05,
                         help='task.settle [s] (negative: as configured)')
     parser.add_argument('--progress-every', type=int, default=20, help='trials per line')
+    parser.add_argument('--mode', choices=('lockstep', 'realtime'), default='lockstep',
+                        help='servo mode of plant and controller')
+    parser.add_argument('--rate', type=float, default=2000.0,
+                        help='servo rate with --mode realtime [Hz] (1000: 1 kHz gains)')
+    parser.add_argument('--stress', type=int, default=0,
+                        help='busy-looping processes beside the node set')
     return parser.parse_args(argv)
 
 
@@ -67,9 +86,67 @@ def build_params(args, folder):
                 overrides['controller'][key] = list(ctrl[key])[:args.moves]
     if args.settle >= 0.0:
         overrides['controller']['task.settle'] = float(args.settle)
+    if args.mode == 'realtime':
+        overrides['plant_simulator'] = realtime_overrides(args.rate, plant=True)
+        overrides['controller'].update(realtime_overrides(args.rate))
     ctrl.update(overrides['controller'])
     task = {k: v for k, v in ctrl.items() if k.startswith('task.')}
     return write_params_file(folder / 'soak_params.yaml', data, overrides, nodes=NODES), task
+
+
+def realtime_overrides(rate, plant=False):
+    """Return the realtime parameters at ``rate`` Hz (feedback for 1 kHz below 2 kHz)."""
+    from wirebonder_ff.core.feedback import design_pid
+    out = {'mode': 'realtime', 'servo_rate_hz': float(rate), 'diagnostics_period': 0.5}
+    if not plant and rate < 2000.0:
+        gains = design_pid(0.9, 15.0, 30.0)  # test/test_nodes_realtime.py
+        out.update({'feedback.kp': gains.kp, 'feedback.ki': gains.ki,
+                    'feedback.kd': gains.kd, 'feedback.tau': gains.tau})
+    return out
+
+
+def busy_loops(n):
+    """Start ``n`` busy-looping processes; return their Popen handles."""
+    return [subprocess.Popen([sys.executable, '-c', 'while True: pass']) for _ in range(n)]
+
+
+def end_processes(procs):
+    """End processes started by :func:`busy_loops`, by their pid."""
+    for proc in procs:
+        proc.kill()
+        proc.wait(timeout=5.0)
+
+
+def watch_servo(client, u_max):
+    """Observe current_command and the plant's diagnostics; return the running figures."""
+    from diagnostic_msgs.msg import DiagnosticArray
+    from sensor_msgs.msg import JointState
+    from wirebonder_ff.nodes.messages import servo_qos
+    seen = {'commands': 0, 'max_abs_u': 0.0, 'nonfinite': 0, 'beyond_u_max': 0,
+            'longest_gap_s': 0.0, 'plant': {}, '_last': None}
+
+    def command(msg):
+        now = time.monotonic()
+        u = msg.effort[0] if len(msg.effort) else float('nan')
+        seen['commands'] += 1
+        if u != u or abs(u) == float('inf'):
+            seen['nonfinite'] += 1
+        else:
+            seen['max_abs_u'] = max(seen['max_abs_u'], abs(u))
+            seen['beyond_u_max'] += abs(u) > u_max
+        if seen['_last'] is not None:
+            seen['longest_gap_s'] = max(seen['longest_gap_s'], now - seen['_last'])
+        seen['_last'] = now
+
+    def diagnostics(msg):
+        for status in msg.status:
+            if status.name.startswith('plant_simulator'):
+                seen['plant'] = {kv.key: kv.value for kv in status.values}
+
+    client.node.create_subscription(JointState, 'current_command', command,
+                                    servo_qos('realtime'))
+    client.node.create_subscription(DiagnosticArray, '/diagnostics', diagnostics, 10)
+    return seen
 
 
 class SoakClient:
@@ -172,14 +249,29 @@ def soak(args):
                 pids = {node: proc.pid for node, proc in zip(NODES, procs)}
                 print(f'[soak] domain {ros.domain_id}, pids {pids}', flush=True)
                 records = decoded_records(client)
-                return _run(args, client, procs, pids, records, task)
+                servo = watch_servo(client, 12.0) if args.mode == 'realtime' else None
+                busy = busy_loops(args.stress)
+                try:
+                    summary = _run(args, client, procs, pids, records, task, servo)
+                finally:
+                    end_processes(busy)
+                if servo is not None:
+                    client.spin_until(lambda: False, 1.0)  # the last plant diagnostics
+                    plant = servo.pop('plant')
+                    servo.pop('_last')
+                    summary['servo'] = dict(servo, **{k: plant.get(k) for k in (
+                        'command_timeouts', 'late_samples', 'missed_samples', 'sample',
+                        'foreign_commands', 'nonfinite_commands')})
+                summary.update(mode=args.mode, stress_processes=args.stress)
+                return summary
             finally:
                 client.close()
 
 
-def _run(args, client, procs, pids, records, task):
+def _run(args, client, procs, pids, records, task, servo=None):
     started = time.monotonic()
     done = calls_start = calls_ilc = 0
+    learn = {'not_learned_from': 0, 'failed_calls': 0, 'errors': [], 'rms_first_last': []}
     start = peak = None
     next_line = args.progress_every
     while done < args.trials:
@@ -191,11 +283,10 @@ def _run(args, client, procs, pids, records, task):
                   f'{_fmt(start)}', flush=True)
         left = args.trials - done
         cycle = calls_start + calls_ilc
-        if cycle % 5 == 4 and left >= args.ilc_trials:
+        if servo is not None or (cycle % 5 == 4 and left >= args.ilc_trials):
             ok, reply = client.trigger('ilc_learner/run_ilc', timeout=60.0 * args.ilc_trials)
-            if not ok:
-                raise RuntimeError(f'run_ilc failed after {done} trials: {reply}')
-            done += len(reply['rms_error'])
+            _learned(learn, ok, reply, servo is None, done)
+            done += len(reply.get('rms_error') or []) or args.ilc_trials
             calls_ilc += 1
         else:
             count = len(records['ids'])
@@ -228,7 +319,21 @@ def _run(args, client, procs, pids, records, task):
             'seconds': round(time.monotonic() - started, 1), 'task': task,
             'start_trial_calls': calls_start, 'run_ilc_calls': calls_ilc,
             'records_seen': len(set(records['ids'])), 'records_refused': records['refused'],
-            'aborted_trials': records['aborted'], 'nodes': nodes}
+            'aborted_trials': records['aborted'], 'learning': learn, 'nodes': nodes}
+
+
+def _learned(learn, ok, reply, strict, done):
+    """Count what one run_ilc call learned (lockstep: a failed call ends the soak)."""
+    if not ok and strict:
+        raise RuntimeError(f'run_ilc failed after {done} trials: {reply}')
+    events = reply.get('events') or []
+    learn['not_learned_from'] += sum('not learned from' in e for e in events)
+    rms = reply.get('rms_error') or []
+    if rms:
+        learn['rms_first_last'].append([float(f'{rms[0]:.3g}'), float(f'{rms[-1]:.3g}')])
+    if not ok:
+        learn['failed_calls'] += 1
+        learn['errors'].append(str(reply.get('error'))[:160])
 
 
 def _fmt(values):
