@@ -286,7 +286,7 @@ def _run(args, client, procs, pids, records, task, servo=None):
         if servo is not None or (cycle % 5 == 4 and left >= args.ilc_trials):
             ok, reply = client.trigger('ilc_learner/run_ilc', timeout=60.0 * args.ilc_trials)
             _learned(learn, ok, reply, servo is None, done)
-            done += len(reply.get('rms_error') or []) or args.ilc_trials
+            done += len(reply.get('rms_error') or []) or 1  # a call failed at once: 1 trial
             calls_ilc += 1
         else:
             count = len(records['ids'])
