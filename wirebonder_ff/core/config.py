@@ -15,15 +15,17 @@ import math
 import yaml
 
 from .feedback import DiscreteFeedback, PidGains
-from .feedforward import FEEDFORWARD_MODES, FeedforwardSpec
+from .feedforward import FEEDFORWARD_MODES, FEEDFORWARD_NONLINEARITIES, FeedforwardSpec
+from .feedforward_models import DEFAULT_CANDIDATES, parse_candidate
 from .plant import PlantParameters
 from .reference import TaskSpec
 from .saturation import SATURATION_SHAPES
 from .servo import HomingSpec, ServoController
+from .wiener import BASES, COULOMB_VELOCITY
 
 __all__ = ['ParameterSpec', 'PARAMETERS', 'check_value', 'node_defaults', 'Config',
            'load_config', 'config_from_dict', 'gains_from', 'homing_from', 'servo_from',
-           'nominal_model_from', 'task_from']
+           'nominal_model_from', 'task_from', 'feedforward_from']
 
 
 @dataclass(frozen=True)
@@ -43,9 +45,11 @@ class ParameterSpec:
     low, high : float
         Inclusive range of a number or of every element of a list.
     choices : tuple of str
-        Allowed values of a string parameter.
+        Allowed values of a string parameter (of every element of a string list).
     max_length : int
         Maximum length of a list parameter.
+    item_check : callable, optional
+        ``item_check(element)`` raising ValueError for a bad element of a string list.
 
     """
 
@@ -56,6 +60,7 @@ class ParameterSpec:
     high: float = math.inf
     choices: tuple = ()
     max_length: int = 64
+    item_check: object = None
 
 
 def _p(*args, **kwargs):
@@ -131,11 +136,26 @@ PARAMETERS = {
         _p('feedforward.mode', 'none', 'none | linear | wiener | ilc',
            choices=FEEDFORWARD_MODES),
         _p('feedforward.theta', [0.0, 0.0],
-           '[theta1 A s/m, theta2 A s^2/m] of F(theta) r', -1e6, 1e6, max_length=2),
+           'one gain per feedforward.bases entry: [theta1 A s/m, theta2 A s^2/m] for the '
+           "paper's [velocity, acceleration]; coulomb [A], jerk [A s^3/m], snap [A s^4/m]",
+           -1e6, 1e6, max_length=len(BASES)),
         _p('feedforward.phi', 10.0, 'saturation parameter phi of the Wiener feedforward [A]',
            1e-6, 1e9),
         _p('feedforward.signal', [0.0], 'learned feedforward for mode ilc [A], one per sample',
            -1e6, 1e6, max_length=10_000_000),
+        # Feedforward models (core/feedforward_models.py): basis and nonlinearity.
+        _p('feedforward.bases', ['velocity', 'acceleration'], 'basis functions Psi(r) of '
+           'the feedforward, one theta each, each name at most once', choices=BASES,
+           max_length=len(BASES)),
+        _p('feedforward.nonlinearity', 'atanh', 'h of mode wiener: atanh (phi atanh(x / '
+           'phi), the paper), algebraic (x / sqrt(1 - (x / phi)^2)) or monotone (learned, '
+           'feedforward.knots and feedforward.log_slopes)', choices=FEEDFORWARD_NONLINEARITIES),
+        _p('feedforward.knots', [1.0], 'knots of the monotone h, > 0, strictly increasing '
+           '[A]', 1e-9, 1e9, max_length=16),
+        _p('feedforward.log_slopes', [0.0], 'log-slopes of the monotone h at its knots, one '
+           'per knot [-]', -50.0, 50.0, max_length=16),
+        _p('feedforward.coulomb_velocity', COULOMB_VELOCITY, 'smoothing velocity of the '
+           'coulomb basis tanh(v / v_s): v_s [m/s]', 1e-9, 10.0),
         _p('monitoring.publish', True, 'publish reference, tracking_error, feedforward'),
         _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
         _p('stall_timeout', 5.0, 'abort a trial when no encoder sample came for this long [s]',
@@ -162,10 +182,17 @@ PARAMETERS = {
         _p('ilc.divergence_factor', 2.0, 'rms growth over the best trial that triggers a '
            'rollback [-]', 1.0, 1e6),
         _p('ilc_bf.trials', 6, 'ILC-BF trials per run_ilc_bf call', 1, 1000),
-        _p('ilc_bf.mode', 'wiener', 'wiener (phi fixed at the fit) or linear',
-           choices=('wiener', 'linear')),
+        _p('ilc_bf.mode', 'wiener', 'wiener (phi fixed at the fit), linear, or model (a '
+           'model of fit.candidates, its nonlinearity fixed: ilc_bf.model)',
+           choices=('wiener', 'linear', 'model')),
+        _p('ilc_bf.model', '', 'the fitted model that ilc_bf.mode model relearns; empty = '
+           'the best model of the last fit'),
         _p('ilc_bf.w_relative', 1e-8, 'ILC-BF robustness weight (relative)', 0.0, 1e6),
         _p('fit.grid_points', 24, 'phi values in the global search of the fit', 2, 1000),
+        _p('fit.candidates', [c.name for c in DEFAULT_CANDIDATES], 'feedforward models '
+           'fit_wiener fits and chooses from by leave-one-move-out cross-validation: names '
+           'of core/feedforward_models.py CANDIDATES or "[name=]basis+basis:nonlinearity"',
+           max_length=32, item_check=parse_candidate),
         _p('trial_timeout', 60.0, 'time allowed for one trial [s]', 0.1, 3600.0),
         _p('state_dir', '', 'directory of the persisted learned state; empty = '
            '~/.ros/wirebonder_ff/<namespace>/<node name>'),
@@ -255,11 +282,32 @@ def check_value(node, name, value):
         if not isinstance(value, str) or (spec.choices and value not in spec.choices):
             fail(f'allowed values are {", ".join(spec.choices)}')
         return value
+    if default and isinstance(default[0], str):
+        return _check_strings(spec, value, fail)
     if not isinstance(value, (list, tuple)):
         fail(f'expected a list of doubles in [{spec.low:g}, {spec.high:g}]')
     if len(value) == 0 or len(value) > spec.max_length:
         fail(f'length must be 1 .. {spec.max_length}')
     return [number(v) for v in value]
+
+
+def _check_strings(spec, value, fail):
+    """Validate a string-list value (elements in ``choices``, ``item_check``)."""
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+        fail('expected a list of strings')
+    if len(value) == 0 or len(value) > spec.max_length:
+        fail(f'length must be 1 .. {spec.max_length}')
+    if spec.choices:
+        bad = [v for v in value if v not in spec.choices]
+        if bad:
+            fail(f'{", ".join(bad)} not allowed: each must be one of {", ".join(spec.choices)}')
+    if spec.item_check is not None:
+        for v in value:
+            try:
+                spec.item_check(v)
+            except ValueError as err:
+                fail(str(err))
+    return list(value)
 
 
 def node_defaults(node):
@@ -325,8 +373,27 @@ class Config:
     def feedforward(self):
         """Return the controller's feedforward spec (without a learned signal)."""
         c = self.values['controller']
-        return FeedforwardSpec(mode=c['feedforward.mode'], theta=tuple(c['feedforward.theta']),
-                               phi=c['feedforward.phi'])
+        return feedforward_from(c)
+
+
+def feedforward_from(values, signal=()):
+    """
+    Return the FeedforwardSpec of a controller parameter dict.
+
+    Raises
+    ------
+    ValueError
+        If the fields do not fit together (theta per basis, log-slope per knot).
+
+    """
+    return FeedforwardSpec(mode=values['feedforward.mode'],
+                           theta=tuple(values['feedforward.theta']),
+                           phi=values['feedforward.phi'], signal=tuple(signal),
+                           bases=tuple(values['feedforward.bases']),
+                           nonlinearity=values['feedforward.nonlinearity'],
+                           knots=tuple(values['feedforward.knots']),
+                           log_slopes=tuple(values['feedforward.log_slopes']),
+                           coulomb_velocity=values['feedforward.coulomb_velocity'])
 
 
 def gains_from(values):

@@ -2,9 +2,13 @@
 The feedforward of a trial: its specification and its signal.
 
 A :class:`FeedforwardSpec` says what feedforward a trial uses (none, the linear
-``F(theta) r``, the Wiener ``h(F(theta) r, phi)`` or a learned signal);
+``Psi(r) theta``, the Wiener ``h(Psi(r) theta)`` or a learned signal);
 :func:`compute_feedforward` turns it into the signal f [A] of a reference, once
-per trial, at the trial boundary.
+per trial, at the trial boundary. The basis ``Psi`` (``bases``) and the
+nonlinearity ``h`` (``nonlinearity`` with ``phi`` or ``knots``/``log_slopes``)
+are those of :mod:`wirebonder_ff.core.feedforward_models`; the defaults are the
+paper's ``[velocity, acceleration]`` and ``phi atanh(. / phi)``, computed as
+before (:func:`~wirebonder_ff.core.wiener.wiener_feedforward`).
 """
 
 from dataclasses import dataclass
@@ -12,11 +16,61 @@ import math
 
 import numpy as np
 
-from .wiener import feedforward_basis, feedforward_operator, wiener_feedforward
+from .nonlinearity import make_nonlinearity
+from .wiener import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
+                     validate_bases, wiener_feedforward)
 
-__all__ = ['FEEDFORWARD_MODES', 'FeedforwardSpec', 'compute_feedforward']
+__all__ = ['FEEDFORWARD_MODES', 'FEEDFORWARD_NONLINEARITIES', 'FeedforwardSpec',
+           'check_feedforward_fields', 'compute_feedforward']
 
 FEEDFORWARD_MODES = ('none', 'linear', 'wiener', 'ilc')
+#: Values of ``feedforward.nonlinearity`` (the h of mode ``wiener``).
+FEEDFORWARD_NONLINEARITIES = ('atanh', 'algebraic', 'monotone')
+
+
+def _floats(values):
+    return tuple(float(v) for v in values)
+
+
+def check_feedforward_fields(mode='none', theta=(0.0, 0.0), phi=10.0, bases=DEFAULT_BASES,
+                             nonlinearity='atanh', knots=(1.0,), log_slopes=(0.0,),
+                             coulomb_velocity=COULOMB_VELOCITY):
+    """
+    Validate every feedforward field on its own (not their lengths against each other).
+
+    ``ros2 param set`` changes one parameter at a time, so the controller checks
+    each change with this and the lengths (theta per basis, a log-slope per knot)
+    when a trial starts (:class:`FeedforwardSpec`).
+
+    Raises
+    ------
+    ValueError
+        Naming the parameter, the value and what is allowed.
+
+    """
+    if mode not in FEEDFORWARD_MODES:
+        raise ValueError(f'feedforward.mode = {mode!r} must be one of '
+                         f'{", ".join(FEEDFORWARD_MODES)}')
+    theta = _floats(theta)
+    if not theta or not all(math.isfinite(v) for v in theta):
+        raise ValueError(f'feedforward.theta = {list(theta)} must be finite values, one per '
+                         'basis')
+    if not (math.isfinite(phi) and phi > 0.0):
+        raise ValueError(f'feedforward.phi = {phi!r} must be finite and > 0')
+    validate_bases(bases)
+    if nonlinearity not in FEEDFORWARD_NONLINEARITIES:
+        raise ValueError(f'feedforward.nonlinearity = {nonlinearity!r} must be one of '
+                         f'{", ".join(FEEDFORWARD_NONLINEARITIES)}')
+    knots = np.asarray(_floats(knots))
+    if knots.size < 1 or not np.all(np.isfinite(knots)) or knots[0] <= 0.0 \
+            or np.any(np.diff(knots) <= 0.0):
+        raise ValueError(f'feedforward.knots = {knots.tolist()} must be finite, > 0 and '
+                         'strictly increasing [A]')
+    if not log_slopes or not all(math.isfinite(v) for v in _floats(log_slopes)):
+        raise ValueError(f'feedforward.log_slopes = {list(log_slopes)} must be finite')
+    if not (math.isfinite(coulomb_velocity) and coulomb_velocity > 0.0):
+        raise ValueError(f'feedforward.coulomb_velocity = {coulomb_velocity!r} must be '
+                         'finite and > 0')
 
 
 @dataclass(frozen=True)
@@ -27,14 +81,23 @@ class FeedforwardSpec:
     Attributes
     ----------
     mode : str
-        ``none`` | ``linear`` (``F(theta) r``) | ``wiener`` (``h(F(theta) r, phi)``) |
+        ``none`` | ``linear`` (``Psi(r) theta``) | ``wiener`` (``h(Psi(r) theta)``) |
         ``ilc`` (a learned signal).
     theta : tuple of float
-        ``(theta1, theta2)`` [A s/m, A s^2/m].
+        One gain per basis; ``(theta1, theta2)`` [A s/m, A s^2/m] for the paper's.
     phi : float
-        Saturation parameter [A] for ``wiener``.
+        Saturation parameter [A] of ``atanh`` and ``algebraic``.
     signal : tuple of float
         The learned f [A] for ``ilc``, one value per trial sample.
+    bases : tuple of str
+        Basis names (:data:`~wirebonder_ff.core.wiener.BASES`).
+    nonlinearity : str
+        h of mode ``wiener``: ``atanh`` | ``algebraic`` | ``monotone``.
+    knots, log_slopes : tuple of float
+        The ``monotone`` h (:class:`~wirebonder_ff.core.nonlinearity.Monotone`):
+        knots [A] and log-slopes [-], as many of each.
+    coulomb_velocity : float
+        Smoothing velocity of the ``coulomb`` basis [m/s].
 
     """
 
@@ -42,18 +105,34 @@ class FeedforwardSpec:
     theta: tuple = (0.0, 0.0)
     phi: float = 10.0
     signal: tuple = ()
+    bases: tuple = DEFAULT_BASES
+    nonlinearity: str = 'atanh'
+    knots: tuple = (1.0,)
+    log_slopes: tuple = (0.0,)
+    coulomb_velocity: float = COULOMB_VELOCITY
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
-        if self.mode not in FEEDFORWARD_MODES:
-            raise ValueError(f'feedforward.mode = {self.mode!r} must be one of '
-                             f'{", ".join(FEEDFORWARD_MODES)}')
-        theta = tuple(float(v) for v in self.theta)
-        if len(theta) != 2 or not all(math.isfinite(v) for v in theta):
-            raise ValueError(f'feedforward.theta = {list(self.theta)} must be 2 finite values')
-        object.__setattr__(self, 'theta', theta)
-        if not (math.isfinite(self.phi) and self.phi > 0.0):
-            raise ValueError(f'feedforward.phi = {self.phi!r} must be finite and > 0')
+        check_feedforward_fields(self.mode, self.theta, self.phi, self.bases,
+                                 self.nonlinearity, self.knots, self.log_slopes,
+                                 self.coulomb_velocity)
+        for name in ('theta', 'knots', 'log_slopes'):
+            object.__setattr__(self, name, _floats(getattr(self, name)))
+        object.__setattr__(self, 'bases', validate_bases(self.bases))
+        if len(self.theta) != len(self.bases):
+            raise ValueError(f'feedforward.theta has {len(self.theta)} values but '
+                             f'feedforward.bases {len(self.bases)} ({", ".join(self.bases)}): '
+                             'one theta per basis')
+        if self.nonlinearity == 'monotone' and len(self.log_slopes) != len(self.knots):
+            raise ValueError(f'feedforward.log_slopes has {len(self.log_slopes)} values but '
+                             f'feedforward.knots {len(self.knots)}: one per knot')
+
+    def h(self):
+        """Return the :class:`~wirebonder_ff.core.nonlinearity.Nonlinearity` of ``wiener``."""
+        if self.nonlinearity == 'monotone':
+            return make_nonlinearity('monotone', {'knots': self.knots,
+                                                  'log_slopes': self.log_slopes})
+        return make_nonlinearity(self.nonlinearity, {'phi': self.phi})
 
 
 def compute_feedforward(spec, r, sample_time):
@@ -74,7 +153,7 @@ def compute_feedforward(spec, r, sample_time):
     f : numpy.ndarray
         Feedforward [A], shape ``(N,)``, finite.
     clipped : int
-        Samples clipped by the atanh domain guard (``wiener``).
+        Samples clipped by the domain guard of h (``wiener``).
 
     """
     n = len(r)
@@ -87,7 +166,9 @@ def compute_feedforward(spec, r, sample_time):
         if not np.all(np.isfinite(f)):
             raise ValueError('feedforward.signal must be finite')
         return f.copy(), 0
-    basis = feedforward_basis(r, sample_time)
+    basis = feedforward_basis(r, sample_time, spec.bases, spec.coulomb_velocity)
     if spec.mode == 'linear':
         return feedforward_operator(spec.theta, basis), 0
-    return wiener_feedforward(spec.theta, spec.phi, basis)
+    if spec.nonlinearity == 'atanh':  # the paper's: as it always was
+        return wiener_feedforward(spec.theta, spec.phi, basis)
+    return spec.h()(feedforward_operator(spec.theta, basis))

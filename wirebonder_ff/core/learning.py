@@ -23,10 +23,12 @@ import numpy as np
 
 from .config import nominal_model_from
 from .feedforward import FeedforwardSpec
+from .feedforward_models import choose_model, DEFAULT_CANDIDATES
 from .ilc_bf import IlcBfResult, run_ilc_bf
+from .model_specs import model_spec, restore_models
 from .noilc import NoilcSolver
 from .sensitivity import ProcessSensitivity
-from .wiener import fit_linear, fit_wiener, WienerFit
+from .wiener import DEFAULT_BASES, fit_linear, fit_wiener, WienerFit
 
 __all__ = ['LearningError', 'FeedforwardLearner']
 
@@ -34,7 +36,7 @@ __all__ = ['LearningError', 'FeedforwardLearner']
 _PARAMETERS = {'wf_relative': 'ilc.wf_relative', 'we': 'ilc.we',
                'grid_points': 'fit.grid_points', 'ilc_bf_w_relative': 'ilc_bf.w_relative',
                'max_bad_fraction': 'ilc.max_bad_fraction',
-               'divergence_factor': 'ilc.divergence_factor'}
+               'divergence_factor': 'ilc.divergence_factor', 'candidates': 'fit.candidates'}
 
 
 class LearningError(RuntimeError):
@@ -82,12 +84,16 @@ class FeedforwardLearner:
         Rms growth over the best trial that counts as divergence.
     max_rollbacks : int
         Rollbacks allowed in one run_ilc call.
+    candidates : sequence of str or ModelSpec, optional
+        The feedforward models :meth:`fit` fits and chooses from (``fit.candidates``);
+        default :data:`~wirebonder_ff.core.feedforward_models.DEFAULT_CANDIDATES`.
 
     """
 
     def __init__(self, nominal_model, *, wf_relative=1e-6, we=1.0, grid_points=24,
                  ilc_bf_w_relative=1e-8, max_bad_fraction=0.01, divergence_factor=2.0,
-                 max_rollbacks=3):
+                 max_rollbacks=3, candidates=None):
+        self.candidates = tuple(DEFAULT_CANDIDATES if candidates is None else candidates)
         self.nominal_model = nominal_model
         self.max_bad_fraction = max_bad_fraction
         self.divergence_factor = divergence_factor
@@ -154,6 +160,7 @@ class FeedforwardLearner:
         self.noilc_rms = []
         self.wiener = None
         self.linear = None
+        self.models = None  # ModelChoice of the last fit
         self.ilc_bf = {}
 
     def state(self):
@@ -173,8 +180,10 @@ class FeedforwardLearner:
                   'linear': self.linear.as_dict() if self.linear else None,
                   'ilc_bf': {m: {'theta': [float(v) for v in r.theta], 'thetas': r.thetas,
                                  'rms_error': r.rms_error,
-                                 'phi': r.phi if math.isfinite(r.phi) else None}
-                             for m, r in self.ilc_bf.items()}}
+                                 'phi': r.phi if math.isfinite(r.phi) else None,
+                                 'bases': list(r.bases), 'nonlinearity': r.nonlinearity}
+                             for m, r in self.ilc_bf.items()},
+                  'models': self.models.as_results() if self.models else None}
         return arrays, header
 
     def restore(self, arrays, header):
@@ -207,7 +216,10 @@ class FeedforwardLearner:
             self.ilc_bf[mode] = IlcBfResult(theta=np.asarray(res['theta'], dtype=float),
                                             thetas=res.get('thetas', []),
                                             rms_error=res.get('rms_error', []),
-                                            phi=math.inf if phi is None else float(phi))
+                                            phi=math.inf if phi is None else float(phi),
+                                            bases=tuple(res.get('bases', DEFAULT_BASES)),
+                                            nonlinearity=dict(res.get('nonlinearity', {})))
+        self.models = restore_models(header.get('models'))
 
     def process_sensitivity(self, sample_time, gains):
         """Return the (cached) SP_hat of the nominal model with a controller."""
@@ -367,9 +379,32 @@ class FeedforwardLearner:
         self.linear = fit_linear(sp, self.feedforward, self.reference)
         self.wiener = fit_wiener(sp, self.feedforward, self.reference,
                                  grid_points=self.grid_points)
+        self.models = choose_model(sp, self.feedforward, self.reference, self.candidates)
         return self.wiener
 
-    def run_ilc_bf(self, backend, trials, mode='wiener', progress=None):
+    def model_fit(self, name=None):
+        """
+        Return a fitted model of the last fit.
+
+        Parameters
+        ----------
+        name : str, optional
+            A name of ``fit.candidates``; default (None or '') the best model.
+
+        Returns
+        -------
+        wirebonder_ff.core.feedforward_models.ModelFit
+
+        """
+        if self.models is None:
+            raise LearningError('no feedforward models fitted yet: call fit_wiener first')
+        name = name or self.models.best
+        if name not in self.models.fits:
+            raise LearningError(f'no fitted model {name!r}; the last fit has '
+                                f'{", ".join(self.models.fits)}')
+        return self.models.fits[name]
+
+    def run_ilc_bf(self, backend, trials, mode='wiener', progress=None, model=None):
         """
         ILC-BF relearning of theta on the backend's current task.
 
@@ -380,16 +415,22 @@ class FeedforwardLearner:
         trials : int
             Number of trials.
         mode : str
-            ``wiener`` (phi fixed at the fitted value) or ``linear``.
+            ``wiener`` (phi fixed at the fitted value), ``linear``, or ``model``
+            (the fitted model ``model``, its nonlinearity fixed, its bases).
         progress : callable, optional
             ``progress(index, theta, record)``.
+        model : str, optional
+            For ``mode='model'``: a fitted model's name; default the best.
 
         Returns
         -------
         IlcBfResult
-            History and final theta.
+            History and final theta; stored in ``self.ilc_bf`` under ``mode``
+            (``model:<name>`` for a model).
 
         """
+        if mode == 'model':
+            return self._run_model_ilc_bf(backend, trials, self.model_fit(model), progress)
         fit = self.wiener if mode == 'wiener' else self.linear
         if fit is None:
             raise LearningError(f'no {mode} fit yet: call fit_wiener first')
@@ -411,6 +452,25 @@ class FeedforwardLearner:
         result = run_ilc_bf(_Replay(first, runner), sp, first.r, fit.theta, trials, phi=phi,
                             w_relative=self.ilc_bf_w_relative, progress=progress)
         self.ilc_bf[mode] = result
+        return result
+
+    def _run_model_ilc_bf(self, backend, trials, fit, progress):
+        """ILC-BF of theta of a fitted model, its nonlinearity fixed."""
+        sp = self.process_sensitivity(backend.sample_time, backend.gains)
+
+        def runner(theta):
+            rec = backend.run(model_spec(fit, theta))
+            self._check_record(rec)
+            return rec
+
+        first = runner(fit.theta)
+        phi = fit.nonlinearity.parameters().get('phi')
+        result = run_ilc_bf(_Replay(first, runner), sp, first.r, fit.theta, trials,
+                            phi=math.inf if phi is None else phi,
+                            w_relative=self.ilc_bf_w_relative, progress=progress,
+                            bases=fit.spec.bases, nonlinearity=fit.nonlinearity,
+                            coulomb_velocity=fit.spec.coulomb_velocity)
+        self.ilc_bf[f'model:{fit.spec.name}'] = result
         return result
 
 

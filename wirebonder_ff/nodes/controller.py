@@ -32,33 +32,42 @@ from .executors import realtime_scheduling, run_node, take
 from .messages import (publish_status, record_message, record_qos, servo_qos, stamp_to_ns,
                        yaml_reply)
 from .parameters import check_overrides, declare_from_table, ParameterGuard
-from ..core.config import gains_from, servo_from, task_from
-from ..core.feedforward import compute_feedforward, FeedforwardSpec
+from ..core.config import feedforward_from, gains_from, servo_from, task_from
+from ..core.feedforward import check_feedforward_fields, compute_feedforward
 from ..core.loop_statistics import LoopStatistics
 from ..core.reference import task_reference
+from ..core.wiener import DEFAULT_BASES
 from ..processes import CONTROLLER
 
 __all__ = ['ControllerNode', 'trial_inputs', 'main']
 
 
 def _feedforward_spec(values):
-    return FeedforwardSpec(mode=values['feedforward.mode'],
-                           theta=tuple(values['feedforward.theta']),
-                           phi=values['feedforward.phi'],
-                           signal=tuple(values['feedforward.signal']))
+    return feedforward_from(values, values['feedforward.signal'])
+
+
+def _check_feedforward(values):
+    """Check every ``feedforward.*`` field alone (lengths: at start_trial)."""
+    check_feedforward_fields(values['feedforward.mode'], values['feedforward.theta'],
+                             values['feedforward.phi'], values['feedforward.bases'],
+                             values['feedforward.nonlinearity'], values['feedforward.knots'],
+                             values['feedforward.log_slopes'],
+                             values['feedforward.coulomb_velocity'])
 
 
 def _check(values):
     """
     Cross-parameter checks that hold for every single change.
 
-    The gains and the feedforward must build. That ``task.distances`` and
-    ``task.accelerations`` have equal lengths, and that an ``ilc`` signal is as
-    long as the task, can only hold once both are set (``ros2 param set`` sets
-    one at a time): ``start_trial`` refuses a trial until they do.
+    The gains must build and every feedforward field be valid on its own. That
+    ``task.distances`` and ``task.accelerations`` have equal lengths, that an
+    ``ilc`` signal is as long as the task, that ``feedforward.theta`` has one
+    value per ``feedforward.bases`` entry and ``feedforward.log_slopes`` one
+    per ``feedforward.knots`` entry, can only hold once both are set (``ros2
+    param set`` sets one at a time): ``start_trial`` refuses a trial until they do.
     """
     gains_from(values)
-    _feedforward_spec(values)
+    _check_feedforward(values)
 
 
 def trial_inputs(values, sample_time):
@@ -176,6 +185,10 @@ class ControllerNode(Node):
         meta = {'trial_id': self.trial_id, 'task_id': task.task_id,
                 'feedforward': values['feedforward.mode'], 'clipped': clipped,
                 'theta': list(values['feedforward.theta']), 'phi': values['feedforward.phi']}
+        if tuple(values['feedforward.bases']) != DEFAULT_BASES or \
+                values['feedforward.nonlinearity'] != 'atanh':
+            meta.update(bases=list(values['feedforward.bases']),
+                        nonlinearity=values['feedforward.nonlinearity'])
         self.servo.begin_trial(r, f, meta)
         self._trial_start = time.monotonic()
         if self.pending is not None:  # lockstep: answer the sample the plant waits on

@@ -22,6 +22,7 @@ from .messages import record_from_message, record_qos
 from .parameters import parameter_message, parameter_value
 from ..core.config import gains_from
 from ..core.learning import LearningError
+from ..core.model_specs import controller_parameters
 
 __all__ = ['call_service', 'ControllerUnavailable', 'ControllerBackend']
 
@@ -155,8 +156,7 @@ class ControllerBackend:
 
     def run(self, spec):
         """Run one trial with feedforward ``spec``; return its TrialRecord."""
-        values = {'feedforward.mode': spec.mode, 'feedforward.theta': list(spec.theta),
-                  'feedforward.phi': spec.phi}
+        values = controller_parameters(spec)  # every feedforward.* of the spec, at once
         if spec.mode == 'ilc':
             values['feedforward.signal'] = list(spec.signal)
         self.set_parameters(values)

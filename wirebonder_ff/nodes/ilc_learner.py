@@ -8,10 +8,13 @@ that trial on ``trial/record``. Services (std_srvs/Trigger, replies in YAML):
 
 - ``~/run_ilc``: ``ilc.trials`` NOILC trials on the controller's current task;
   the per-trial rms error in the reply.
-- ``~/fit_wiener``: the control-relevant fit on the last NOILC result; applies
-  theta and phi to the controller (``feedforward.mode`` wiener).
+- ``~/fit_wiener``: the control-relevant fit on the last NOILC result: the
+  paper's Wiener and linear fits, and every model of ``fit.candidates``, of
+  which the best by cross-validation is applied to the controller (all its
+  ``feedforward.*`` in one atomic set).
 - ``~/run_ilc_bf``: ILC-BF relearning of theta (``ilc_bf.mode``: wiener with phi
-  fixed at the fit, or linear); applies the final theta.
+  fixed at the fit, linear, or model: ``ilc_bf.model`` with its nonlinearity
+  fixed); applies the final theta.
 - ``~/reset``: forget the learned signals and parameters (the state file too).
 
 The learned state persists in ``state_dir`` (one file, written atomically after
@@ -43,6 +46,7 @@ from .executors import run_node
 from .messages import publish_status, yaml_reply
 from .parameters import check_overrides, declare_from_table, ParameterGuard
 from ..core.learning import FeedforwardLearner, LearningError
+from ..core.model_specs import controller_parameters, model_spec
 from ..core.persistence import clear_state, load_state, move_aside, save_state, StateError
 from ..learned_params import controller_key, FILE_NAME, write_learned_params
 from ..processes import ILC_LEARNER
@@ -182,13 +186,13 @@ class IlcLearnerNode(Node):
         fit = self.learner.fit(self.backend.sample_time, self.backend.gains)
         self._save_state()
         self._write_learned_params('wiener', fit.theta, fit.phi)
-        self.backend.set_parameters({'feedforward.mode': 'wiener',
-                                     'feedforward.theta': [float(v) for v in fit.theta],
-                                     'feedforward.phi': float(fit.phi)})
+        best = self.learner.model_fit()
+        self.backend.set_parameters(controller_parameters(model_spec(best)))
         lin = self.learner.linear
         return {'applied': True, 'wiener': {**fit.as_dict(), 'grid': fit.grid},
                 'linear': lin.as_dict(),
-                'phi_over_peak_noilc': fit.phi / float(abs(self.learner.feedforward).max())}
+                'phi_over_peak_noilc': fit.phi / float(abs(self.learner.feedforward).max()),
+                **self.learner.models.as_results()}
 
     def _run_ilc_bf(self):
         self.backend.refresh()
@@ -201,6 +205,8 @@ class IlcLearnerNode(Node):
             self._progress('run_ilc_bf', trial=j + 1, of=trials, rms_error=rec.rms_error,
                            theta=[float(t) for t in theta])
 
+        if mode == 'model':
+            return self._run_model_ilc_bf(trials, progress)
         with self._recorded('run_ilc_bf') as backend:
             result = self.learner.run_ilc_bf(backend, trials, mode, progress=progress)
         self._save_state()
@@ -215,6 +221,19 @@ class IlcLearnerNode(Node):
                 'phi': float(result.phi) if math.isfinite(result.phi) else None,
                 'thetas': result.thetas, 'rms_error': [float(f'{v:.9g}')
                                                        for v in result.rms_error]}
+
+    def _run_model_ilc_bf(self, trials, progress):
+        """ILC-BF of a fitted model (ilc_bf.model; empty: the best), applied when done."""
+        fit = self.learner.model_fit(self.values['ilc_bf.model'])
+        with self._recorded('run_ilc_bf') as backend:
+            result = self.learner.run_ilc_bf(backend, trials, 'model', progress=progress,
+                                             model=fit.spec.name)
+        self._save_state()
+        self.backend.set_parameters(controller_parameters(model_spec(fit, result.theta)))
+        return {'mode': 'model', 'model': fit.spec.name, 'task_id': self.backend.task_id,
+                'bases': list(fit.spec.bases), 'nonlinearity': result.nonlinearity,
+                'theta': [float(v) for v in result.theta], 'thetas': result.thetas,
+                'rms_error': [float(f'{v:.9g}') for v in result.rms_error]}
 
     def _recorded(self, call):
         """Record the trials of one call as a new bag when recording.directory is set."""
@@ -247,6 +266,7 @@ class IlcLearnerNode(Node):
                   'last_rms_error': lr.noilc_rms[-1] if lr.noilc_rms else '',
                   'fitted': lr.wiener is not None,
                   'phi': lr.wiener.phi if lr.wiener is not None else '',
+                  'best_model': lr.models.best if lr.models is not None else '',
                   'bad_records': self.backend.bad_records, 'last_error': self.last_error}
         publish_status(self, self.diag_pub, 'learning', level, self.last_error or self.state,
                        values)
