@@ -22,8 +22,11 @@ from matplotlib.figure import Figure
 from matplotlib.ticker import FixedLocator, NullFormatter, ScalarFormatter
 import numpy as np
 
+from .core.nonlinearity import make_nonlinearity
+from .core.saturation import Saturation
+
 __all__ = ['FIGURES', 'fig4_error_feedforward', 'fig5_saturation', 'fig6_landscape',
-           'fig7_theta2', 'make_figures']
+           'fig5b_models', 'fig7_theta2', 'make_figures']
 
 #: File name and caption of each figure, by key.
 FIGURES = {
@@ -37,6 +40,11 @@ FIGURES = {
              'Fig. 5. Current-force relation normalised to the maximum NOILC current: the '
              'linear relation of the pre-existing feedforward, the saturation curve (13) '
              'with the identified phi, and the simulated truth i_max.'),
+    'fig5b': ('fig5b_models_nonlinearity.png',
+              'Fig. 5b. Fig. 5 for every feedforward model fitted (fit.candidates): the '
+              'identified current-force relation x = h^-1(u) of each model, normalised to '
+              'the maximum NOILC current, against the simulated truth g(u) (read for this '
+              'figure only; the fit and the choice never see it); the best model bold.'),
     'fig6': ('fig6_cost_landscape.png',
              'Fig. 6. Control-relevant cost K(theta, phi) (10), normalised to '
              '||SP_hat f_NOILC||^2, over the saturation parameter and the mass parameter at '
@@ -218,6 +226,58 @@ def fig5_saturation(path, phi, i_max, peak_current, span=3.0, points=400):
     ax.set_title('Current-force relation, magnetic saturation (paper Fig. 5)')
     ax.grid(True, alpha=0.3)
     ax.legend(loc='upper left', fontsize=8)
+    return _save(fig, path)
+
+
+def fig5b_models(path, models, best, truth, peak_current, span=3.0, points=400):
+    """
+    Plot the identified relation of every model against the true saturation (Fig. 5b).
+
+    Parameters
+    ----------
+    path : str or pathlib.Path
+        Output PNG.
+    models : dict
+        results.json ``models`` (``nonlinearity``, ``parameters``).
+    best : str
+        Name of the chosen model (drawn bold).
+    truth : callable
+        The simulated ``g(u)`` [A] for an array of currents [A].
+    peak_current : float
+        ``max |f_NOILC|`` [A].
+    span : float
+        Largest normalised current shown.
+    points : int
+        Number of curve points.
+
+    Returns
+    -------
+    pathlib.Path
+        The written file.
+
+    """
+    fig = _new_figure(6.5, 5.0)
+    ax = fig.subplots()
+    ax.axvspan(0.0, 1.0, color='0.92', zorder=0, label=r'current range of $f_{NOILC}$')
+    u = np.linspace(0.0, span, points) * peak_current
+    ax.plot(u / peak_current, truth(u) / peak_current, color='k', linestyle=':',
+            linewidth=2.5, label='simulated truth g(u)', zorder=5)
+    for i, (name, entry) in enumerate(models.items()):
+        params = {k: v for k, v in entry['parameters'].items() if k != 'theta'}
+        h = make_nonlinearity(entry['nonlinearity'], params)
+        x = np.linspace(0.0, span, points) * peak_current
+        hx, slope, _, _ = h.derivatives(x)
+        keep = slope > 0.0  # beyond the domain guard h is constant: not part of the curve
+        ax.plot(hx[keep] / peak_current, x[keep] / peak_current,
+                color=f'C{i % 10}', linewidth=2.5 if name == best else 1.2,
+                label=f'{name} ({entry["nonlinearity"]})' + (' - best' if name == best else ''))
+    ax.set_xlim(0.0, span)
+    ax.set_ylim(0.0, span)
+    ax.set_xlabel(r'current $u\,/\,\max|f_{NOILC}|$ [-]')
+    ax.set_ylabel(r'force-producing current $x = h^{-1}(u)\,/\,\max|f_{NOILC}|$ [-]')
+    ax.set_title('Identified current-force relation per model (Fig. 5 generalised)')
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc='upper left', fontsize=7)
     return _save(fig, path)
 
 
@@ -410,7 +470,7 @@ def make_figures(results, signals, output_dir):
     labels = {'noilc': f'NOILC (trial {trials})', 'linear': 'pre-existing: linear fit',
               'wiener': 'developed: Wiener fit'}
     methods = [(labels[m], signals[f'e_{m}'], signals[f'f_{m}']) for m in labels]
-    return {
+    figures = {
         'fig4': fig4_error_feedforward(out / FIGURES['fig4'][0], signals['time'],
                                        signals['reference'], signals['acceleration'],
                                        methods),
@@ -424,3 +484,17 @@ def make_figures(results, signals, output_dir):
                             {'linear': flex['spread_linear'], 'wiener': flex['spread_wiener']},
                             results['truth']['theta2']),
     }
+    if results.get('models'):
+        figures['fig5b'] = fig5b_models(out / FIGURES['fig5b'][0], results['models'],
+                                        results['best_model'], _true_saturation(results),
+                                        peak)
+    return figures
+
+
+def _true_saturation(results):
+    """Return the simulated g(u) of results.json ``plant`` (for Fig. 5b only)."""
+    p = results['plant']
+    shape = p.get('saturation.shape', 'tanh')
+    table = (p['saturation.table_current'], p['saturation.table_force']) \
+        if shape == 'table' else ((), ())
+    return Saturation(shape, p['i_max'], *table)

@@ -153,11 +153,15 @@ class NodeSetDriver:
     def fit(self):
         """Fit through ``/ilc_learner/fit_wiener``."""
         info = self._call('fit_wiener')
-        return {'wiener': info['wiener'], 'linear': info['linear']}
+        return {'wiener': info['wiener'], 'linear': info['linear'],
+                'models': {k: info[k] for k in ('models', 'best_model', 'model_choice')}}
 
-    def ilc_bf(self, mode, trials):
-        """Run ILC-BF through ``/ilc_learner/run_ilc_bf``."""
-        self._set_learner({'ilc_bf.mode': mode, 'ilc_bf.trials': int(trials)})
+    def ilc_bf(self, mode, trials, model=None):
+        """Run ILC-BF through ``/ilc_learner/run_ilc_bf`` (``ilc_bf.model`` for a model)."""
+        values = {'ilc_bf.mode': mode, 'ilc_bf.trials': int(trials)}
+        if mode == 'model':
+            values['ilc_bf.model'] = model or ''
+        self._set_learner(values)
         info = self._call('run_ilc_bf')
         return {'theta': info['theta'], 'thetas': info['thetas'],
                 'rms_error': info['rms_error']}

@@ -60,16 +60,22 @@ class OfflineDriver:
     def fit(self):
         """Fit the Wiener and the linear feedforward on the last NOILC result."""
         wiener = self.learner.fit(self.backend.sample_time, self.backend.gains)
-        return {name: {**fit.as_dict(), 'grid': fit.grid}
-                for name, fit in (('wiener', wiener), ('linear', self.learner.linear))}
+        out = {name: {**fit.as_dict(), 'grid': fit.grid}
+               for name, fit in (('wiener', wiener), ('linear', self.learner.linear))}
+        out['models'] = self.learner.models.as_results()
+        return out
 
-    def ilc_bf(self, mode, trials):
+    def ilc_bf(self, mode, trials, model=None):
         """Relearn theta with ILC-BF on the current task (see the module docstring)."""
-        def on_trial(j, theta, rec):
-            self._progress(f'  ILC-BF {mode} trial {j + 1}/{trials}: theta2 {theta[1]:.6g} '
-                           f'A s^2/m, rms error {rec.rms_error:.3e} m')
+        what = f'{mode} {model}' if model else mode
 
-        result = self.learner.run_ilc_bf(self.backend, trials, mode, progress=on_trial)
+        def on_trial(j, theta, rec):
+            self._progress(f'  ILC-BF {what} trial {j + 1}/{trials}: theta '
+                           f'{[float(f"{t:.6g}") for t in theta]}, rms error '
+                           f'{rec.rms_error:.3e} m')
+
+        result = self.learner.run_ilc_bf(self.backend, trials, mode, progress=on_trial,
+                                         model=model)
         return {'theta': [float(v) for v in result.theta], 'thetas': result.thetas,
                 'rms_error': [float(v) for v in result.rms_error]}
 

@@ -139,6 +139,38 @@ def _key_numbers(results):
     ]
 
 
+def _model_rows(results):
+    """Return one row per fitted feedforward model (results.json ``models``)."""
+    rows = []
+    for name, m in results.get('models', {}).items():
+        cv = m.get('cv', {})
+        rows.append((name + (' (best)' if name == results.get('best_model') else ''),
+                     '+'.join(m['bases']), m['nonlinearity'], str(m['n_parameters']),
+                     f'{m["relative_cost"]:.3e}', _shown(cv.get('relative'), 'ratio'),
+                     _shown(m['extrapolation_rms'], 'rms'),
+                     _shown(m['extrapolation_over_linear'], 'ratio'),
+                     _shown(m['extrapolation_over_floor'], 'ratio'),
+                     _shown(m['spread'], 'percent')))
+    return rows
+
+
+_MODEL_HEADER = ('model', 'bases', 'h', 'parameters', 'cost K / ||SP f||^2', 'cross-validated',
+                 'extrapolation rms', '/ linear', '/ noise floor', 'spread of theta_acc')
+
+
+def _models_section(results):
+    """Return the report lines of the feedforward models (none without models)."""
+    if not results.get('models'):
+        return []
+    choice = results.get('model_choice', {})
+    return ['## Feedforward models (fit.candidates)', '',
+            f'Chosen: **{results["best_model"]}**, by {choice.get("criterion", "-")}. '
+            'Extrapolation on the extrapolation references (not used for fitting); spread '
+            'of the acceleration theta relearned by ILC-BF per flexibility reference, '
+            f'measured for {", ".join(choice.get("ilc_bf_models", []))} ("-": not run).', '',
+            _format_table(_MODEL_HEADER, _model_rows(results), markdown=True), '']
+
+
 def write_report(results, output_dir):
     """
     Write ``report.md``: configuration, results table and the four figures.
@@ -165,8 +197,11 @@ def write_report(results, output_dir):
         targets_table(results, markdown=True), '',
         '## Headline numbers', '',
         _format_table(('quantity', 'value'), _key_numbers(results), markdown=True), '',
+        *_models_section(results),
         '## Figures', '']
     for key, (name, caption) in FIGURES.items():
+        if key == 'fig5b' and not results.get('models'):
+            continue
         parts += [f'![Fig. {key[3:]}]({name})', '', f'*{caption}*', '']
     path = output_dir / 'report.md'
     path.write_text('\n'.join(parts), encoding='utf-8')

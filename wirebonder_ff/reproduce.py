@@ -14,7 +14,9 @@ Steps of :func:`run_experiment`:
 4. the cost landscape over (phi, theta2) at the optimal theta1 (paper Fig. 6);
 5. task flexibility: ILC-BF relearns theta per single-move reference, linear and
    Wiener (phi fixed), and the spread of theta2 across references (paper Fig. 7);
-6. extrapolation: one trial per unseen reference with each fitted feedforward.
+6. extrapolation: one trial per unseen reference with each fitted feedforward;
+   then the same for every model of ``fit.candidates``, and ILC-BF per reference
+   for some of them (:func:`wirebonder_ff.studies.model_study`).
 
 It writes ``results.json``, ``signals.npz`` (the Fig. 4 signals), the four
 figures of :mod:`wirebonder_ff.figures` and ``report.md`` to the output directory,
@@ -36,11 +38,13 @@ Driver protocol
     (r, m).
 ``fit() -> dict``
     Control-relevant fit on the last NOILC result: ``wiener`` and ``linear``, each
-    ``WienerFit.as_dict()`` plus ``grid`` (``WienerFit.grid``).
-``ilc_bf(mode, trials) -> dict``
-    ILC-BF on the current task, ``mode`` ``'linear'`` or ``'wiener'`` (phi fixed at
-    the fit), from the fitted theta: ``theta`` (final), ``thetas`` (per trial),
-    ``rms_error`` (per trial, m).
+    ``WienerFit.as_dict()`` plus ``grid`` (``WienerFit.grid``), and ``models``
+    (``ModelChoice.as_results()`` of the ``fit.candidates`` fit).
+``ilc_bf(mode, trials, model=None) -> dict``
+    ILC-BF on the current task, ``mode`` ``'linear'``, ``'wiener'`` (phi fixed at
+    the fit) or ``'model'`` (the fitted model ``model``, its h fixed), from the
+    fitted theta: ``theta`` (final), ``thetas`` (per trial), ``rms_error`` (per
+    trial, m).
 ``trial(spec) -> TrialRecord``
     One trial of the current task with a
     :class:`~wirebonder_ff.core.feedforward.FeedforwardSpec`.
@@ -62,7 +66,6 @@ bad configuration.
 
 import argparse
 from collections import namedtuple
-import math
 from pathlib import Path
 import sys
 import time
@@ -72,7 +75,6 @@ import numpy as np
 from . import __version__
 from .core.config import Config, load_config
 from .core.feedforward import FeedforwardSpec
-from .core.reference import TaskSpec
 from .core.sensitivity import ProcessSensitivity
 from .core.simulated_backend import SimulationBackend
 from .core.wiener import cost_landscape, feedforward_basis
@@ -81,6 +83,8 @@ from .learned_params import FILE_NAME, write_fit_params
 from .offline_driver import OfflineDriver
 from .recording import record_driver, TrialBagWriter
 from .report import target_rows, targets_table, write_report, write_results
+from .studies import model_study, ratio as _ratio, references as _references
+from .studies import single_move as _single_move, task_flexibility as _task_flexibility
 
 __all__ = ['noise_floor_rms', 'run_experiment', 'main']
 
@@ -138,24 +142,10 @@ def noise_floor_rms(config, samples):
     return backend.loop.run(np.zeros(int(samples)), FeedforwardSpec('none')).rms_error
 
 
-def _ratio(num, den):
-    """Return ``num / den``, or None when either is missing or the ratio is not finite."""
-    if num is None or den is None or den == 0.0:
-        return None
-    value = num / den
-    return float(value) if math.isfinite(value) else None
-
-
 def _relative_error(value, truth):
     """Return ``value / truth - 1``, or None when the value is missing."""
     ratio = _ratio(value, truth)
     return None if ratio is None else ratio - 1.0
-
-
-def _spread(values):
-    """Return ``(max - min) / mean`` of a list of values [-]."""
-    values = np.asarray(values, dtype=float)
-    return _ratio(float(np.ptp(values)), float(np.mean(values)))
 
 
 def _plant_summary(config):
@@ -277,38 +267,6 @@ def _landscape(config, noilc, wiener):
             'peak_feedforward': peak, 'cost_scale': float(np.sum(sp.apply(f) ** 2))}
 
 
-def _single_move(task, distance, acceleration):
-    """Return a one-move task with the dwell, lead and settle of ``task``."""
-    return TaskSpec(distances=(distance,), accelerations=(acceleration,), dwell=task.dwell,
-                    lead=task.lead, settle=task.settle)
-
-
-def _references(config, prefix):
-    """Return the ``(distance, acceleration)`` pairs of a ``reproduce`` study."""
-    params = config['reproduce']
-    return list(zip(params[prefix + 'distances'], params[prefix + 'accelerations']))
-
-
-def _task_flexibility(config, driver, progress):
-    """ILC-BF per single-move reference, linear then Wiener (paper Fig. 7)."""
-    trials = config['ilc_learner']['ilc_bf.trials']
-    refs = []
-    for i, (d, a) in enumerate(_references(config, 'flexibility.')):
-        progress(f'  reference {i + 1}: distance {d * 1e3:g} mm, peak acceleration {a:g} m/s^2')
-        driver.set_task(_single_move(config.task, d, a))
-        entry = {'distance': d, 'acceleration': a}
-        for mode in ('linear', 'wiener'):
-            result = driver.ilc_bf(mode, trials)
-            entry.update({f'theta2_{mode}': result['theta'][1], f'theta_{mode}': result['theta'],
-                          f'rms_{mode}': result['rms_error'][-1]})
-        refs.append(entry)
-    spreads = {mode: _spread([r[f'theta2_{mode}'] for r in refs])
-               for mode in ('linear', 'wiener')}
-    return {'references': refs, 'spread_linear': spreads['linear'],
-            'spread_wiener': spreads['wiener'],
-            'ratio': _ratio(spreads['linear'], spreads['wiener'])}
-
-
 def _extrapolation(config, driver, fits):
     """One trial per unseen reference with each fitted feedforward."""
     specs = {'linear': FeedforwardSpec('linear', theta=tuple(fits['linear']['theta'])),
@@ -409,6 +367,8 @@ def run_experiment(config, driver, progress=print, config_path=None):
     results['task_flexibility'] = _task_flexibility(config, driver, progress)
     progress('[6/6] extrapolation to unseen references')
     results['extrapolation'] = _extrapolation(config, driver, fits)
+    progress('      feedforward models: extrapolation and ILC-BF per reference')
+    results.update(model_study(config, driver, fits, floor, progress))
     results['targets'] = _evaluate_targets(results)
     results['seconds'] = time.perf_counter() - t0
     results['signals'] = signals

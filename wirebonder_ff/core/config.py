@@ -214,6 +214,9 @@ PARAMETERS = {
         _p('extrapolation.accelerations', [30.0, 45.0, 70.0, 75.0],
            'their peak accelerations [m/s^2]', 1e-3, 1e4),
         _p('landscape.points', 41, 'grid points per axis of the cost landscape', 3, 401),
+        _p('models.ilc_bf', 'chosen', 'feedforward models relearned by ILC-BF per flexibility '
+           'reference for their mass-parameter spread: chosen (the best, the paper and the '
+           'linear model) or all', choices=('chosen', 'all')),
     ),
 }
 

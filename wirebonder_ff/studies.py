@@ -1,0 +1,168 @@
+"""
+The per-reference studies of ``reproduce``: task flexibility and the feedforward models.
+
+:func:`task_flexibility` is the paper's Fig. 7 study (ILC-BF per single-move
+reference, linear and Wiener). :func:`model_study` evaluates every model of the
+learner's ``fit.candidates`` fit (:mod:`wirebonder_ff.core.feedforward_models`)
+on references not used for fitting: its extrapolation rms (one trial per
+``extrapolation.*`` reference with the model's fitted feedforward) and the
+spread of its mass parameter (the theta of the ``acceleration`` basis) relearned
+by ILC-BF, the model's nonlinearity fixed, per ``flexibility.*`` reference.
+ILC-BF per reference costs ``ilc_bf.trials`` trials per reference and model, so
+with ``models.ilc_bf: chosen`` (default) it runs for the best model, the
+paper's and the linear one only; ``all`` runs it for every model. Everything
+here is measured from trials; the truth is not read.
+"""
+
+import math
+
+import numpy as np
+
+from .core.model_specs import model_spec, restore_models
+from .core.reference import TaskSpec
+
+__all__ = ['ratio', 'spread', 'single_move', 'references', 'task_flexibility',
+           'model_study', 'MODEL_ILC_BF']
+
+#: Values of the reproduce parameter ``models.ilc_bf``.
+MODEL_ILC_BF = ('chosen', 'all')
+
+
+def _silent(*_args, **_kwargs):
+    """Discard a progress message."""
+
+
+def ratio(num, den):
+    """Return ``num / den``, or None when either is missing or the ratio is not finite."""
+    if num is None or den is None or den == 0.0:
+        return None
+    value = num / den
+    return float(value) if math.isfinite(value) else None
+
+
+def spread(values):
+    """Return ``(max - min) / mean`` of a list of values [-]."""
+    values = np.asarray(values, dtype=float)
+    return ratio(float(np.ptp(values)), float(np.mean(values)))
+
+
+def single_move(task, distance, acceleration):
+    """Return a one-move task with the dwell, lead and settle of ``task``."""
+    return TaskSpec(distances=(distance,), accelerations=(acceleration,), dwell=task.dwell,
+                    lead=task.lead, settle=task.settle)
+
+
+def references(config, prefix):
+    """Return the ``(distance, acceleration)`` pairs of a ``reproduce`` study."""
+    params = config['reproduce']
+    return list(zip(params[prefix + 'distances'], params[prefix + 'accelerations']))
+
+
+def task_flexibility(config, driver, progress):
+    """ILC-BF per single-move reference, linear then Wiener (paper Fig. 7)."""
+    trials = config['ilc_learner']['ilc_bf.trials']
+    refs = []
+    for i, (d, a) in enumerate(references(config, 'flexibility.')):
+        progress(f'  reference {i + 1}: distance {d * 1e3:g} mm, peak acceleration {a:g} m/s^2')
+        driver.set_task(single_move(config.task, d, a))
+        entry = {'distance': d, 'acceleration': a}
+        for mode in ('linear', 'wiener'):
+            result = driver.ilc_bf(mode, trials)
+            entry.update({f'theta2_{mode}': result['theta'][1], f'theta_{mode}': result['theta'],
+                          f'rms_{mode}': result['rms_error'][-1]})
+        refs.append(entry)
+    spreads = {mode: spread([r[f'theta2_{mode}'] for r in refs])
+               for mode in ('linear', 'wiener')}
+    return {'references': refs, 'spread_linear': spreads['linear'],
+            'spread_wiener': spreads['wiener'],
+            'ratio': ratio(spreads['linear'], spreads['wiener'])}
+
+
+def _extrapolation_rms(config, driver, choice):
+    """Rms error per model and extrapolation reference (None: the trial aborted)."""
+    per = {name: [] for name in choice.fits}
+    for d, a in references(config, 'extrapolation.'):
+        driver.set_task(single_move(config.task, d, a))
+        for name, fit in choice.fits.items():
+            rec = driver.trial(model_spec(fit))
+            per[name].append(None if rec.meta.get('aborted') else float(rec.rms_error))
+    return per
+
+
+def _ilc_bf_models(config, choice):
+    """Return the models ILC-BF runs for per reference (``models.ilc_bf``)."""
+    if config['reproduce']['models.ilc_bf'] == 'all':
+        return list(choice.fits)
+    return list(dict.fromkeys(n for n in (choice.best, 'paper', 'linear') if n in choice.fits))
+
+
+def _mass_parameters(config, driver, choice, which, progress):
+    """ILC-BF per flexibility reference and model: the final theta of acceleration."""
+    trials = config['ilc_learner']['ilc_bf.trials']
+    per = {name: [] for name in which}
+    for i, (d, a) in enumerate(references(config, 'flexibility.')):
+        progress(f'  models, reference {i + 1}: ILC-BF of {", ".join(which)}')
+        driver.set_task(single_move(config.task, d, a))
+        for name in which:
+            result = driver.ilc_bf('model', trials, model=name)
+            bases = choice.fits[name].spec.bases
+            per[name].append(result['theta'][bases.index('acceleration')]
+                             if 'acceleration' in bases else None)
+    return per
+
+
+def model_study(config, driver, fits, noise_floor, progress=_silent):
+    """
+    Extrapolation rms and mass-parameter spread of every fitted model.
+
+    Parameters
+    ----------
+    config : wirebonder_ff.core.config.Config
+        The configuration (``reproduce`` references, ``ilc_bf.trials``).
+    driver : object
+        The reproduce driver (``trial``, ``set_task``, ``ilc_bf(mode, trials, model=)``).
+    fits : dict
+        The driver's ``fit()``; its ``models`` is ``ModelChoice.as_results()``.
+    noise_floor : float
+        Rms of the noise-induced error [m].
+    progress : callable
+        ``progress(message)``.
+
+    Returns
+    -------
+    dict
+        ``models`` {name: the fit entry plus ``extrapolation_rms`` (mean over the
+        references [m], None if a trial aborted), ``extrapolation_references``,
+        ``extrapolation_over_linear``, ``extrapolation_over_floor``, ``spread``
+        (of the acceleration theta over the flexibility references [-], None
+        where not measured), ``mass_parameters``}, ``best_model`` and
+        ``model_choice`` (criterion, folds, ``ilc_bf_models``, and the cost of
+        the best model over the paper's, cross-validated and on all data).
+
+    """
+    data = fits.get('models')
+    if not data:
+        return {}
+    choice = restore_models(data)
+    rms = _extrapolation_rms(config, driver, choice)
+    which = _ilc_bf_models(config, choice)
+    mass = _mass_parameters(config, driver, choice, which, progress)
+    models = {}
+    means = {n: (None if not v or any(x is None for x in v) else float(np.mean(v)))
+             for n, v in rms.items()}
+    for name, entry in data['models'].items():
+        values = mass.get(name)
+        measured = values is not None and all(v is not None for v in values)
+        models[name] = {**entry, 'extrapolation_rms': means[name],
+                        'extrapolation_references': rms[name],
+                        'extrapolation_over_linear': ratio(means[name], means.get('linear')),
+                        'extrapolation_over_floor': ratio(means[name], noise_floor),
+                        'spread': spread(values) if measured else None,
+                        'mass_parameters': values if measured else None}
+    summary = dict(data.get('model_choice', {}))
+    summary['ilc_bf_models'] = which
+    best, paper = choice.fits[choice.best], choice.fits.get('paper')
+    if paper is not None:
+        summary['best_over_paper_cv'] = ratio(best.cv.get('relative'), paper.cv.get('relative'))
+        summary['best_over_paper_cost'] = ratio(best.cost, paper.cost)
+    return {'models': models, 'best_model': choice.best, 'model_choice': summary}
