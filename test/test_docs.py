@@ -77,9 +77,18 @@ def _number(text):
     return float(text)
 
 
+def _is_number(text):
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def _documented_default(cell):
     value = yaml.safe_load(cell.strip('`'))
-    if isinstance(value, list):
+    if isinstance(value, list) and not all(isinstance(v, str) and not _is_number(v)
+                                           for v in value):
         return [_number(v) if isinstance(v, str) else v for v in value]
     if isinstance(value, str):
         try:
@@ -91,6 +100,8 @@ def _documented_default(cell):
 
 def _same(documented, default):
     if isinstance(default, bool) or isinstance(default, str):
+        return documented == default
+    if isinstance(default, list) and default and isinstance(default[0], str):
         return documented == default
     if isinstance(default, list):
         return isinstance(documented, list) and len(documented) == len(default) and \
@@ -108,6 +119,8 @@ def _type_name(default):
         return 'double'
     if isinstance(default, str):
         return 'string'
+    if default and isinstance(default[0], str):
+        return 'string[]'
     return 'double[]'
 
 

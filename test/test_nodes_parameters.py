@@ -58,7 +58,8 @@ def test_invalid_parameters_are_refused_and_nothing_changes(tmp_path):
     params = write_config(tmp_path / 'params.yaml', data)
     n = SimulationBackend(config_from_dict(data)).reference.size
     ctrl = ['u_max', 'feedforward.mode', 'task.distances', 'task.accelerations',
-            'feedforward.theta', 'feedforward.signal', 'feedforward.phi']
+            'feedforward.theta', 'feedforward.signal', 'feedforward.phi', 'feedforward.bases',
+            'feedforward.nonlinearity', 'feedforward.knots', 'feedforward.log_slopes']
     with ros_context() as ros:
         with node_set(ros, params) as (client, _):
             before = client.get_parameters('controller', ctrl)
@@ -75,8 +76,20 @@ def test_invalid_parameters_are_refused_and_nothing_changes(tmp_path):
                  'task.distances'),
                 ('controller', parameter_msg('task.accelerations', [50.0, 0.0]),
                  'task.accelerations'),
-                ('controller', parameter_msg('feedforward.theta', [0.1, 0.06, 1.0]),
-                 'feedforward.theta'),
+                ('controller', parameter_msg('feedforward.theta', [0.1] * 6),
+                 'feedforward.theta'),  # more than the 5 bases there are
+                ('controller', parameter_msg('feedforward.bases', ['velocity', 'mass']),
+                 'feedforward.bases'),
+                ('controller', parameter_msg('feedforward.bases', ['velocity', 'velocity']),
+                 'feedforward.bases'),
+                ('controller', parameter_msg('feedforward.nonlinearity', 'cubic'),
+                 'feedforward.nonlinearity'),
+                ('controller', parameter_msg('feedforward.knots', [2.0, 1.0]),
+                 'feedforward.knots'),
+                ('controller', parameter_msg('feedforward.coulomb_velocity', 0.0),
+                 'feedforward.coulomb_velocity'),
+                ('ilc_learner', parameter_msg('fit.candidates', ['paper', 'velocity:cubic']),
+                 'fit.candidates'),
                 ('controller', parameter_msg('feedforward.phi', -2.0), 'feedforward.phi'),
                 ('ilc_learner', parameter_msg('ilc.wf_relative', 0.0), 'ilc.wf_relative'),
                 ('plant_simulator', parameter_msg('mass', 2.0), 'mass'),  # read-only
@@ -103,6 +116,11 @@ def test_invalid_parameters_are_refused_and_nothing_changes(tmp_path):
             late = [
                 ({'feedforward.mode': 'ilc'}, 'feedforward.signal'),  # the 1-sample default
                 ({'task.distances': [0.01, 0.01]}, 'task.distances'),  # 2 distances, 1 acc.
+                ({'feedforward.theta': [0.1, 0.06, 1.0]}, 'feedforward.theta'),  # 2 bases
+                ({'feedforward.bases': ['velocity', 'acceleration', 'coulomb']},
+                 'feedforward.bases'),  # 2 thetas
+                ({'feedforward.nonlinearity': 'monotone', 'feedforward.knots': [1.0, 2.0]},
+                 'feedforward.log_slopes'),  # 1 log-slope
             ]
             signal = [0.001 * k for k in range(n)]
             for values, name in late:

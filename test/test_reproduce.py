@@ -142,3 +142,27 @@ def test_bad_config_names_the_parameter(tmp_path, capsys):
 def test_bad_arguments(tmp_path, capsys):
     assert main(['--output', str(tmp_path)]) == 2
     assert '--config' in capsys.readouterr().err
+
+
+def test_models_and_best_model(run):
+    results = run[2]
+    models, best = results['models'], results['best_model']
+    assert list(models) == ['paper', 'linear', 'coulomb', 'algebraic', 'coulomb_algebraic',
+                            'coulomb_monotone']  # fit.candidates at its default
+    assert best in models
+    for name, m in models.items():
+        assert len(m['parameters']['theta']) == len(m['bases']), name
+        assert _is_number(m['cost']) and _is_number(m['extrapolation_rms']), name
+        assert len(m['extrapolation_references']) == 1, name
+    measured = results['model_choice']['ilc_bf_models']
+    assert set(measured) == {best, 'paper', 'linear'}  # models.ilc_bf: chosen
+    for name, m in models.items():
+        assert (m['spread'] is not None) == (name in measured), name
+    # The paper's and the linear model: the extrapolation of the paper's fits, up to the
+    # noise of other trials (the paper's is near the noise floor).
+    assert models['paper']['extrapolation_rms'] == pytest.approx(
+        results['extrapolation']['rms_error_wiener'], rel=0.2)
+    assert models['linear']['extrapolation_rms'] == pytest.approx(
+        results['extrapolation']['rms_error_linear'], rel=1e-2)
+    report = (run[1] / 'report.md').read_text(encoding='utf-8')
+    assert '## Feedforward models' in report and f'{best} (best)' in report

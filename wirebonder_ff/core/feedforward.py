@@ -120,7 +120,8 @@ class FeedforwardSpec:
             object.__setattr__(self, name, _floats(getattr(self, name)))
         object.__setattr__(self, 'bases', validate_bases(self.bases))
         if len(self.theta) != len(self.bases):
-            raise ValueError(f'feedforward.theta has {len(self.theta)} values but '
+            raise ValueError(f'feedforward.theta = {list(self.theta)} has {len(self.theta)} '
+                             'values but '
                              f'feedforward.bases {len(self.bases)} ({", ".join(self.bases)}): '
                              'one theta per basis')
         if self.nonlinearity == 'monotone' and len(self.log_slopes) != len(self.knots):

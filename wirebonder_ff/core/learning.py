@@ -382,6 +382,21 @@ class FeedforwardLearner:
         self.models = choose_model(sp, self.feedforward, self.reference, self.candidates)
         return self.wiener
 
+    def chosen_feedforward(self):
+        """
+        Return the FeedforwardSpec of the best model of the last fit.
+
+        When the best model is the paper's class (``[velocity, acceleration]``,
+        ``atanh``), it is the paper's fit (``self.wiener``, the one reported as
+        ``wiener``), so the default applies exactly what it always did.
+        """
+        best = self.model_fit()
+        if best.spec.bases == DEFAULT_BASES and best.spec.nonlinearity == 'atanh' \
+                and self.wiener is not None and math.isfinite(self.wiener.phi):
+            return FeedforwardSpec('wiener', theta=tuple(self.wiener.theta),
+                                   phi=self.wiener.phi)
+        return model_spec(best)
+
     def model_fit(self, name=None):
         """
         Return a fitted model of the last fit.

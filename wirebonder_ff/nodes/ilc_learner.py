@@ -186,8 +186,7 @@ class IlcLearnerNode(Node):
         fit = self.learner.fit(self.backend.sample_time, self.backend.gains)
         self._save_state()
         self._write_learned_params('wiener', fit.theta, fit.phi)
-        best = self.learner.model_fit()
-        self.backend.set_parameters(controller_parameters(model_spec(best)))
+        self.backend.set_parameters(controller_parameters(self.learner.chosen_feedforward()))
         lin = self.learner.linear
         return {'applied': True, 'wiener': {**fit.as_dict(), 'grid': fit.grid},
                 'linear': lin.as_dict(),
