@@ -177,7 +177,7 @@ class _MuFamily(Nonlinearity):
     @property
     def mu(self):
         """``1 / phi^2`` [1/A^2]."""
-        return 0.0 if math.isinf(self.phi) else 1.0 / self.phi ** 2
+        return 0.0 if math.isinf(self.phi) else 1.0 / (self.phi * self.phi)  # no overflow
 
     @property
     def vector(self):
@@ -208,7 +208,10 @@ class _MuFamily(Nonlinearity):
         mu = self.mu
         if mu <= 0.0 or not np.isfinite(cov[0, 0]):
             return {}
-        return {'phi': math.sqrt(max(cov[0, 0], 0.0)) * 0.5 * mu ** -1.5}
+        try:
+            return {'phi': math.sqrt(max(cov[0, 0], 0.0)) * 0.5 * mu ** -1.5}
+        except OverflowError:  # mu at the linear limit in all but name
+            return {'phi': math.inf}
 
 
 class Atanh(_MuFamily):
