@@ -108,8 +108,10 @@ def test_out_of_choices_names_the_choices():
 
 
 def test_list_length_is_checked():
+    msg = message_of(params('controller', **{'feedforward.theta': [1.0] * 6}))
+    assert 'controller.feedforward.theta' in msg and '1 .. 5' in msg  # 5 bases at most
     msg = message_of(params('controller', **{'feedforward.theta': [1.0, 2.0, 3.0]}))
-    assert 'controller.feedforward.theta' in msg and '1 .. 2' in msg
+    assert 'feedforward.theta = [1.0, 2.0, 3.0] has 3 values' in msg  # 2 bases
 
 
 def test_int_for_a_double_is_refused():

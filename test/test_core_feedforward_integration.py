@@ -98,7 +98,7 @@ def test_field_checks_that_need_two_parameters_wait_for_the_trial():
 
 @pytest.fixture(scope='module')
 def learned():
-    """A learner whose 'NOILC result' is the paper model's f, fitted with three models."""
+    """Fit three models to a 'NOILC result' that is the paper model's f."""
     learner = FeedforwardLearner.from_parameters(
         {**node_defaults('ilc_learner'), 'fit.grid_points': 8,
          'fit.candidates': ['paper', 'linear', 'coulomb_monotone']}, 2000.0)
