@@ -62,7 +62,7 @@ class OfflineDriver:
         wiener = self.learner.fit(self.backend.sample_time, self.backend.gains)
         out = {name: {**fit.as_dict(), 'grid': fit.grid}
                for name, fit in (('wiener', wiener), ('linear', self.learner.linear))}
-        out['models'] = self.learner.models.as_results()
+        out['models'] = self.learner.models.as_results() if self.learner.models else None
         return out
 
     def ilc_bf(self, mode, trials, model=None):

@@ -141,7 +141,7 @@ def model_study(config, driver, fits, noise_floor, progress=_silent):
 
     """
     data = fits.get('models')
-    if not data:
+    if not data or not data.get('models'):
         return {}
     choice = restore_models(data)
     rms = _extrapolation_rms(config, driver, choice)

@@ -161,6 +161,7 @@ class FeedforwardLearner:
         self.wiener = None
         self.linear = None
         self.models = None  # ModelChoice of the last fit
+        self.models_skipped = ''  # why the last fit chose no model
         self.ilc_bf = {}
 
     def state(self):
@@ -379,7 +380,14 @@ class FeedforwardLearner:
         self.linear = fit_linear(sp, self.feedforward, self.reference)
         self.wiener = fit_wiener(sp, self.feedforward, self.reference,
                                  grid_points=self.grid_points)
-        self.models = choose_model(sp, self.feedforward, self.reference, self.candidates)
+        self.models, self.models_skipped = None, ''
+        try:
+            self.models = choose_model(sp, self.feedforward, self.reference, self.candidates)
+        except ValueError as err:  # e.g. a one-move task: nothing to cross-validate on
+            if 'cross-validation' not in str(err):
+                raise
+            self.models_skipped = f'no model choice: {err}; the paper\'s fit is applied'
+            self.events.append(self.models_skipped)
         return self.wiener
 
     def chosen_feedforward(self):
@@ -390,6 +398,10 @@ class FeedforwardLearner:
         ``atanh``), it is the paper's fit (``self.wiener``, the one reported as
         ``wiener``), so the default applies exactly what it always did.
         """
+        if self.models is None and self.wiener is not None:  # no choice was possible
+            return FeedforwardSpec('wiener', theta=tuple(self.wiener.theta),
+                                   phi=self.wiener.phi) if math.isfinite(self.wiener.phi) \
+                else FeedforwardSpec('linear', theta=tuple(self.wiener.theta))
         best = self.model_fit()
         if best.spec.bases == DEFAULT_BASES and best.spec.nonlinearity == 'atanh' \
                 and self.wiener is not None and math.isfinite(self.wiener.phi):

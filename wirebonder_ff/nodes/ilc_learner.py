@@ -191,7 +191,9 @@ class IlcLearnerNode(Node):
         return {'applied': True, 'wiener': {**fit.as_dict(), 'grid': fit.grid},
                 'linear': lin.as_dict(),
                 'phi_over_peak_noilc': fit.phi / float(abs(self.learner.feedforward).max()),
-                **self.learner.models.as_results()}
+                **(self.learner.models.as_results() if self.learner.models else
+                   {'models': {}, 'best_model': None,
+                    'model_choice': {'criterion': self.learner.models_skipped}})}
 
     def _run_ilc_bf(self):
         self.backend.refresh()
