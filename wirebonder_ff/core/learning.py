@@ -386,7 +386,7 @@ class FeedforwardLearner:
         except ValueError as err:  # e.g. a one-move task: nothing to cross-validate on
             if 'cross-validation' not in str(err):
                 raise
-            self.models_skipped = f'no model choice: {err}; the paper\'s fit is applied'
+            self.models_skipped = f"no model choice: {err}; the paper's fit is applied"
             self.events.append(self.models_skipped)
         return self.wiener
 
