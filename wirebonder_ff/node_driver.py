@@ -3,7 +3,7 @@ Drive the ROS 2 node set for ``reproduce`` (the paper's experiment through the n
 
 :class:`NodeSetDriver` implements the driver protocol of
 :mod:`wirebonder_ff.reproduce` only through the node set's services, topics and
-parameters: ``/ilc_learner/run_ilc``, ``fit_wiener``, ``run_ilc_bf``,
+parameters: ``/ilc_learner/run_ilc``, ``fit_wiener``, ``run_ilc_bf``, ``identify``,
 ``/controller/start_trial``, the controller's and learner's parameter services,
 and ``trial/record``. It starts the three executables (from the colcon install
 tree when it exists, else ``python -m wirebonder_ff.nodes.<name>``) with the
@@ -81,7 +81,8 @@ class NodeSetDriver:
         self.node.create_subscription(Float64MultiArray, 'trial/record', self._on_record,
                                       record_qos())
         self._learner = {name: self.node.create_client(Trigger, f'{ILC_LEARNER}/{name}')
-                         for name in ('run_ilc', 'fit_wiener', 'run_ilc_bf', 'reset')}
+                         for name in ('run_ilc', 'fit_wiener', 'run_ilc_bf', 'reset',
+                                      'identify')}
         self._learner_params = self.node.create_client(
             SetParametersAtomically, f'{ILC_LEARNER}/set_parameters_atomically')
         deadline = time.monotonic() + startup_timeout
@@ -161,6 +162,24 @@ class NodeSetDriver:
         info = self._call('run_ilc_bf')
         return {'theta': info['theta'], 'thetas': info['thetas'],
                 'rms_error': info['rms_error']}
+
+    def identify(self):
+        """
+        Identify the nominal model through ``/ilc_learner/identify``.
+
+        Returns
+        -------
+        dict
+            The ``identification`` entry of the reply (``mass_over_kf``,
+            ``damping_over_kf``, ``flex_modes``, ``fit_error``, ``seconds``).
+
+        Raises
+        ------
+        RuntimeError
+            If the learner refused (the reason in the message).
+
+        """
+        return self._call('identify')['identification']
 
     def trial(self, spec):
         """Run one trial through the controller's parameters and ``start_trial``."""

@@ -128,6 +128,12 @@ PARAMETERS = {
         _p('task.lead', 0.01, 'rest before the first move [s]', 0.0, 10.0),
         _p('task.settle', 0.1, 'rest after the last move [s]; NOILC keeps f at zero here',
            0.0, 10.0),
+        _p('task.kind', 'moves', 'moves: the out-and-back moves of task.distances and '
+           'task.accelerations; reference: the samples of task.reference (an excitation trial '
+           'of identification, meta excitation true)', choices=('moves', 'reference')),
+        _p('task.reference', [0.0], 'reference of task.kind reference, one per sample [m] (at '
+           'least 2; a start away from the stage is homed to first)', -10.0, 10.0,
+           max_length=10_000_000),
         _p('feedforward.mode', 'none', 'none | linear | wiener | ilc',
            choices=FEEDFORWARD_MODES),
         _p('feedforward.theta', [0.0, 0.0],

@@ -16,12 +16,22 @@ changes are validated when set and take effect at the next trial boundary,
 never in the middle of a trial. ``reference``, ``tracking_error`` and
 ``feedforward`` (std_msgs/Float64) carry the trial samples live while
 ``monitoring.publish`` is true.
+
+The task is the out-and-back moves of ``task.*`` (``task.kind`` moves) or, with
+``task.kind`` reference, the samples of ``task.reference`` (the excitation trials
+of identification; their records have ``meta['excitation']`` true and a task id
+of their own, ``ref-`` and a hash of the samples). An ``ilc`` signal runs only on
+the task it was set for: ``feedforward.signal`` is tagged with the task id when
+it is set (a signal set again with the same content keeps its first tag), and a
+trial whose task id differs from the tag is refused.
 """
 
+import hashlib
 import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -38,7 +48,9 @@ from ..core.loop_statistics import LoopStatistics
 from ..core.reference import task_reference
 from ..processes import CONTROLLER
 
-__all__ = ['ControllerNode', 'trial_inputs', 'main']
+__all__ = ['ControllerNode', 'trial_inputs', 'reference_task_id', 'main']
+
+_ANY_TASK = object()  # trial_inputs without the check of the signal's task
 
 
 def _feedforward_spec(values):
@@ -61,14 +73,42 @@ def _check(values):
     _feedforward_spec(values)
 
 
-def trial_inputs(values, sample_time):
+def reference_task_id(r):
+    """Return the task id of a sampled reference: ``ref-`` and 12 hex digits of its hash."""
+    data = np.ascontiguousarray(r, dtype=np.float64).tobytes()
+    return 'ref-' + hashlib.sha1(data).hexdigest()[:12]
+
+
+def _task(values, sample_time):
+    """Return ``(task_id, r)`` of the task of ``values`` (``task.kind``)."""
+    if values['task.kind'] == 'moves':
+        task = task_from(values)
+        return task.task_id, task_reference(task, sample_time)
+    r = np.asarray(values['task.reference'], dtype=float)
+    if r.size < 2:
+        raise ValueError(f'task.reference has {r.size} sample(s): task.kind reference needs '
+                         'at least 2 (set task.reference first, or together with task.kind)')
+    return reference_task_id(r), r
+
+
+def trial_inputs(values, sample_time, signal_task=_ANY_TASK):
     """
     Build the reference and feedforward of a trial from the controller parameters.
+
+    Parameters
+    ----------
+    values : dict
+        The controller parameters.
+    sample_time : float
+        Ts [s].
+    signal_task : str or None, optional
+        Task id ``feedforward.signal`` was set for (None: unknown); mode ``ilc``
+        is refused on any other task. Default: not checked.
 
     Returns
     -------
     tuple
-        ``(task, r, f, clipped)``.
+        ``(task_id, r, f, clipped)``.
 
     Raises
     ------
@@ -76,14 +116,22 @@ def trial_inputs(values, sample_time):
         If the task or the feedforward does not fit (the message says why).
 
     """
-    task = task_from(values)
-    r = task_reference(task, sample_time)
+    task_id, r = _task(values, sample_time)
     spec = _feedforward_spec(values)
-    if spec.mode == 'ilc' and len(spec.signal) != r.size:
-        raise ValueError(f'feedforward.signal has {len(spec.signal)} samples but the task '
-                         f'has {r.size}')
+    if spec.mode == 'ilc':
+        if len(spec.signal) != r.size:
+            raise ValueError(f'feedforward.signal has {len(spec.signal)} samples but the task '
+                             f'has {r.size}')
+        if signal_task is not _ANY_TASK and signal_task != task_id:
+            raise ValueError(f'feedforward.signal was set for task {signal_task} but the task '
+                             f'is {task_id}: a learned signal runs only on its own task '
+                             '(set feedforward.signal again)')
     f, clipped = compute_feedforward(spec, r, sample_time)
-    return task, r, f, clipped
+    return task_id, r, f, clipped
+
+
+def _signal_hash(signal):
+    return hashlib.sha1(np.ascontiguousarray(signal, dtype=np.float64).tobytes()).digest()
 
 
 class ControllerNode(Node):
@@ -96,6 +144,9 @@ class ControllerNode(Node):
         check_overrides(self, 'controller')
         _check(self.values)
         trial_inputs(self.values, 1.0 / self.values['servo_rate_hz'])
+        self._signal = (None, None)  # (hash, task id) of the current feedforward.signal
+        self._replaced = (None, None)  # and of the one it replaced
+        self._tag_signal()
         ParameterGuard(self, 'controller', self.values, check=_check,
                        applied=self._on_applied)
         self.mode = self.values['mode']
@@ -153,7 +204,31 @@ class ControllerNode(Node):
             servo.continue_from(old)
         return servo
 
+    @property
+    def signal_task(self):
+        """Task id the current feedforward.signal was set for (None: no task)."""
+        return self._signal[1]
+
+    def _tag_signal(self):
+        """
+        Tag a newly set feedforward.signal with the current task.
+
+        A signal set back to the one it replaced (an excitation trial restoring
+        the previous feedforward) gets that one's tag back, not the current task's.
+        """
+        key = _signal_hash(self.values['feedforward.signal'])
+        if key == self._replaced[0]:
+            tag = self._replaced[1]
+        else:
+            try:
+                tag = _task(self.values, 1.0 / self.values['servo_rate_hz'])[0]
+            except ValueError:
+                tag = None  # set while the task did not build: runs on no task
+        self._replaced, self._signal = self._signal, (key, tag)
+
     def _on_applied(self, changed):
+        if 'feedforward.signal' in changed:
+            self._tag_signal()
         if any(n.startswith(('feedback.', 'homing.')) or n in ('u_max', 'error_limit')
                for n in changed):
             self._config_dirty = True  # rebuilt at the next trial boundary
@@ -165,7 +240,8 @@ class ControllerNode(Node):
                               trial_id=self.trial_id)
         values = dict(self.values)  # the snapshot this trial runs with
         try:
-            task, r, f, clipped = trial_inputs(values, self.sample_time)
+            task_id, r, f, clipped = trial_inputs(values, self.sample_time,
+                                                  self.signal_task)
         except ValueError as err:
             return yaml_reply(response, False, error=str(err))
         if self._config_dirty:
@@ -173,15 +249,17 @@ class ControllerNode(Node):
             self._config_dirty = False
         self.trial_id += 1
         self.clipped_total += clipped
-        meta = {'trial_id': self.trial_id, 'task_id': task.task_id,
+        meta = {'trial_id': self.trial_id, 'task_id': task_id,
                 'feedforward': values['feedforward.mode'], 'clipped': clipped,
                 'theta': list(values['feedforward.theta']), 'phi': values['feedforward.phi']}
+        if values['task.kind'] == 'reference':
+            meta['excitation'] = True
         self.servo.begin_trial(r, f, meta)
         self._trial_start = time.monotonic()
         if self.pending is not None:  # lockstep: answer the sample the plant waits on
             msg, self.pending = self.pending, None
             self._on_encoder(msg)
-        return yaml_reply(response, True, trial_id=self.trial_id, task_id=task.task_id,
+        return yaml_reply(response, True, trial_id=self.trial_id, task_id=task_id,
                           samples=int(r.size), duration_s=float(r.size * self.sample_time),
                           feedforward=values['feedforward.mode'], clipped=clipped)
 

@@ -5,13 +5,16 @@ The controller as a trial backend, through its services and topics.
 :mod:`wirebonder_ff.core.learning`) of the ``ilc_learner`` node and of the node
 driver: it sets the controller's ``feedforward.*`` parameters through its
 parameter service, calls ``controller/start_trial`` and waits for that trial on
-``trial/record``. :func:`call_service` calls a service from a thread other than
+``trial/record``. :meth:`ControllerBackend.run_excitation` runs an excitation
+trial (``task.kind`` reference) and restores the task and feedforward after it.
+:func:`call_service` calls a service from a thread other than
 the executor's with a timeout.
 """
 
 import threading
 import time
 
+import numpy as np
 from rcl_interfaces.srv import GetParameters, SetParametersAtomically
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup, ReentrantCallbackGroup
 from std_msgs.msg import Float64MultiArray
@@ -83,6 +86,7 @@ class ControllerBackend:
         self.gains = None
         self.settle_samples = 0
         self.task_id = None
+        self.u_max = None
 
     def _on_record(self, msg):
         try:
@@ -133,14 +137,22 @@ class ControllerBackend:
         raise ControllerUnavailable(f'{client.srv_name} did not answer within {timeout:g} s '
                                     '(twice, the second time with new clients)')
 
-    def refresh(self):
-        """Read the controller's servo rate, gains and task settle time."""
-        names = ['servo_rate_hz', 'feedback.kp', 'feedback.ki', 'feedback.kd',
-                 'feedback.tau', 'task.settle']
+    def get_parameters(self, names):
+        """Return ``{name: value}`` of controller parameters."""
+        names = list(names)
         resp = self._call('get_parameters', GetParameters.Request(names=names))
         if len(resp.values) != len(names):
             raise ControllerUnavailable('the controller did not return its parameters')
-        values = {n: parameter_value(v) for n, v in zip(names, resp.values)}
+        try:
+            return {n: parameter_value(v) for n, v in zip(names, resp.values)}
+        except ValueError as err:
+            raise ControllerUnavailable(f'the controller lacks one of {names}: {err}') from None
+
+    def refresh(self):
+        """Read the controller's servo rate, gains, actuator limit and task settle time."""
+        values = self.get_parameters(['servo_rate_hz', 'feedback.kp', 'feedback.ki',
+                                      'feedback.kd', 'feedback.tau', 'task.settle', 'u_max'])
+        self.u_max = values['u_max']
         self.sample_time = 1.0 / values['servo_rate_hz']
         self.gains = gains_from(values)
         self.settle_samples = int(round(values['task.settle'] / self.sample_time))
@@ -160,6 +172,72 @@ class ControllerBackend:
         if spec.mode == 'ilc':
             values['feedforward.signal'] = list(spec.signal)
         self.set_parameters(values)
+        record = self._start_and_wait()
+        self.task_id = record.meta.get('task_id')
+        return record
+
+    _EXCITATION = ('task.kind', 'task.reference', 'feedforward.mode', 'feedforward.signal')
+
+    def run_excitation(self, reference, feedforward):
+        """
+        Run one excitation trial: a given reference and feedforward, not the task's.
+
+        Sets ``task.kind`` reference, ``task.reference``, ``feedforward.mode`` ilc
+        and ``feedforward.signal`` in one atomic request, runs the trial, and sets
+        the four back to what they were (also when the trial failed), as
+        :meth:`wirebonder_ff.core.simulated_backend.SimulationBackend.run_excitation`
+        leaves the task unchanged.
+
+        Parameters
+        ----------
+        reference, feedforward : numpy.ndarray
+            r [m] and f [A], shape ``(N,)``, N >= 2, finite.
+
+        Returns
+        -------
+        wirebonder_ff.core.trials.TrialRecord
+            The trial; ``meta['excitation']`` is True, ``meta['task_id']`` the
+            reference's own (``ref-...``).
+
+        Raises
+        ------
+        ValueError
+            If r or f is not finite, not 1-D or of different lengths.
+        LearningError
+            If the controller refuses the trial or the restore.
+
+        """
+        r = np.asarray(reference, dtype=float)
+        f = np.asarray(feedforward, dtype=float)
+        if r.ndim != 1 or r.shape != f.shape or r.size < 2:
+            raise ValueError(f'reference {r.shape} and feedforward {f.shape} must be 1-D, of '
+                             'equal length >= 2')
+        if not (np.all(np.isfinite(r)) and np.all(np.isfinite(f))):
+            raise ValueError('reference and feedforward must be finite')
+        previous = self.get_parameters(self._EXCITATION)
+        self.set_parameters({'task.kind': 'reference', 'task.reference': r,
+                             'feedforward.mode': 'ilc', 'feedforward.signal': f})
+        record = None
+        try:
+            record = self._start_and_wait()
+        finally:
+            self._restore(previous, failed=record is None)
+        if not record.meta.get('excitation'):
+            raise LearningError(f'trial {record.meta.get("trial_id")} is not an excitation '
+                                'trial (does the controller know task.kind?)')
+        return record
+
+    def _restore(self, previous, failed=False):
+        try:
+            self.set_parameters(previous)
+        except LearningError as err:
+            self.node.get_logger().error(f'the task after the excitation trial was not '
+                                         f'restored: {err}')
+            if not failed:
+                raise
+
+    def _start_and_wait(self):
+        """Call ``start_trial`` and wait for the trial's record."""
         asked = time.monotonic()
         resp = self._call('start_trial', Trigger.Request())
         info = yaml.safe_load(resp.message) if resp.message else {}
@@ -175,6 +253,4 @@ class ControllerBackend:
                         f'trial {trial_id} did not come back within the trial timeout; '
                         'are the controller and the plant running?')
                 self._cond.wait(timeout=min(left, 0.5))
-            record = self._records.pop(trial_id)[1]
-        self.task_id = record.meta.get('task_id')
-        return record
+            return self._records.pop(trial_id)[1]

@@ -13,6 +13,9 @@ that trial on ``trial/record``. Services (std_srvs/Trigger, replies in YAML):
 - ``~/run_ilc_bf``: ILC-BF relearning of theta (``ilc_bf.mode``: wiener with phi
   fixed at the fit, or linear); applies the final theta.
 - ``~/reset``: forget the learned signals and parameters (the state file too).
+- ``~/identify``: excitation trials through the controller, the nominal model
+  fitted to them and set as this node's ``model.*`` parameters
+  (:mod:`wirebonder_ff.nodes.identification_service`).
 
 The learned state persists in ``state_dir`` (one file, written atomically after
 every trial and every fit), so ``fit_wiener`` works after a ``kill -9`` and a
@@ -40,6 +43,7 @@ import yaml
 
 from .controller_client import ControllerBackend
 from .executors import run_node
+from .identification_service import identify_call, robustness_summary
 from .messages import publish_status, yaml_reply
 from .parameters import check_overrides, declare_from_table, ParameterGuard
 from ..core.learning import FeedforwardLearner, LearningError
@@ -73,7 +77,8 @@ class IlcLearnerNode(Node):
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
         group = ReentrantCallbackGroup()
         for service, handler in (('run_ilc', self._run_ilc), ('fit_wiener', self._fit_wiener),
-                                 ('run_ilc_bf', self._run_ilc_bf), ('reset', self._reset)):
+                                 ('run_ilc_bf', self._run_ilc_bf), ('reset', self._reset),
+                                 ('identify', self._identify)):
             self.create_service(Trigger, f'~/{service}', self._guarded(service, handler),
                                 callback_group=group)
         self.create_timer(1.0, self._publish_diagnostics,
@@ -234,6 +239,9 @@ class IlcLearnerNode(Node):
             self.last_error = f'cannot write {path}: {err}'
             self.get_logger().error(self.last_error)
 
+    def _identify(self):
+        return identify_call(self)
+
     def _reset(self):
         self.learner.reset()
         clear_state(self.state_file)
@@ -248,6 +256,9 @@ class IlcLearnerNode(Node):
                   'fitted': lr.wiener is not None,
                   'phi': lr.wiener.phi if lr.wiener is not None else '',
                   'bad_records': self.backend.bad_records, 'last_error': self.last_error}
+        robustness = robustness_summary(lr)
+        if robustness is not None and 'margin' in robustness:
+            values['robustness_margin'] = robustness['margin']
         publish_status(self, self.diag_pub, 'learning', level, self.last_error or self.state,
                        values)
 
