@@ -25,7 +25,6 @@ from node_client import config_dict, node_command, node_set, write_config
 import numpy as np
 import pytest
 from ros_harness import launched, REPO_ROOT, ros_context
-from std_msgs.msg import String
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedforward import FeedforwardSpec
 from wirebonder_ff.core.identification import design_excitation
@@ -123,6 +122,7 @@ def test_excitation_trial_equals_the_core_and_the_task_comes_back(tmp_path):
 
 
 def _progress(client):
+    from std_msgs.msg import String
     return client.collect(String, 'ilc_learner/progress',
                           convert=lambda m: yaml.safe_load(m.data))
 
