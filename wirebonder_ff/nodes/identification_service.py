@@ -144,7 +144,8 @@ def identify_call(node):
     def progress(*args, **fields):
         text = ' '.join(str(a) for a in args if not hasattr(a, 'signals'))
         log.info(f'identify: {text} {fields}'.rstrip())
-        node._progress('identify', step=text, **{k: _plain(v) for k, v in fields.items()})
+        fields = {k: _plain(v) for k, v in fields.items() if k != 'what'}
+        node._progress('identify', **{'step': text, **fields})
 
     with node._recorded('identify') as backend:
         counted = _Progress(backend, trial_done)
