@@ -89,6 +89,10 @@ def take_with_info(subscription):
         return subscription.handle.take_message(subscription.msg_type, False)
 
 
+#: Executor turns (of ``spin_period``) without a gap before it runs regardless.
+STARVED_TURNS = 5
+
+
 def poll_loop(nodes, executor, spin_period=0.02, spin_margin=2e-4, spin_budget=5e-4):
     """
     Serve realtime servo paths from a wait set of their own, the executor in between.
@@ -104,7 +108,11 @@ def poll_loop(nodes, executor, spin_period=0.02, spin_margin=2e-4, spin_budget=5
     0.1 ms here) or the next executor turn. The executor runs the other
     callbacks (services, parameters, timers) without waiting about once every
     ``spin_period`` seconds, and only with ``spin_budget`` seconds to spare
-    before the next deadline.
+    before the next deadline: at most 40 % of the shortest ``poll_period`` of
+    the nodes (a 2 kHz loop never has 0.5 ms to spare). An executor that found
+    no such gap for ``STARVED_TURNS`` turns runs anyway: a missed deadline is
+    counted by the servo path, a starved executor would leave services,
+    parameters and diagnostics unanswered for as long as the loop runs.
     """
     import gc
 
@@ -117,6 +125,9 @@ def poll_loop(nodes, executor, spin_period=0.02, spin_margin=2e-4, spin_budget=5
     wait_set = (_rclpy.WaitSet(len(subscriptions), 0, 0, 0, 0, 0, context.handle)
                 if subscriptions else None)
     handles = [s.handle for s in subscriptions]
+    periods = [n.poll_period for n in nodes if getattr(n, 'poll_period', None)]
+    if periods:
+        spin_budget = min(spin_budget, 0.4 * min(periods))
     gc.freeze()  # start-up objects out of the collector's way: shorter pauses in the loop
     next_spin = time.monotonic() + spin_period
     while rclpy.ok():
@@ -131,7 +142,8 @@ def poll_loop(nodes, executor, spin_period=0.02, spin_margin=2e-4, spin_budget=5
             t = deadline()
             if t is not None and t < due:
                 due = t
-        if now >= next_spin and due - now > spin_budget:
+        starved = now >= next_spin + STARVED_TURNS * spin_period
+        if now >= next_spin and (due - now > spin_budget or starved):
             executor.spin_once(timeout_sec=0.0)
             next_spin = time.monotonic() + spin_period
             continue

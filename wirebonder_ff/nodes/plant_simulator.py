@@ -99,6 +99,7 @@ class PlantSimulatorNode(Node):
             self.poll = self._realtime_poll  # run_nodes serves it with poll_loop
             self.poll_subscriptions = []  # commands are only needed at the deadline
             self.poll_deadline = lambda: self._next_deadline
+            self.poll_period = self.period  # poll_loop sizes the executor's slot by it
             self._published_wall_ns = 0
         self.scheduling = (realtime_scheduling(self, self.values['realtime_priority'])
                            if self.mode == 'realtime' else 'SCHED_OTHER (lockstep)')
