@@ -327,3 +327,51 @@ def test_a_trial_stalled_before_its_first_sample_is_a_valid_aborted_record(tmp_p
             assert client.spin_until(lambda: records or refused, 10.0), client.logs()
     assert not refused, refused
     assert records[0].meta['aborted'] and 'stalled' in records[0].meta['abort_reason']
+
+
+@pytest.mark.timeout(60)
+def test_a_trial_started_on_a_restarted_plant_aborts_at_once(tmp_path):
+    # The race: the plant is restarted and start_trial overtakes its first sample, so
+    # the trial answers the old plant's last sample; the new plant's stamps are older
+    # than the trial's first. The trial must end at once as "plant restarted", not
+    # after the stall timeout (set long here so the difference shows).
+    stall = 30.0
+    data = config_dict(controller={'stall_timeout': stall})
+    config = config_from_dict(data)
+    params = write_config(tmp_path / 'params.yaml', data)
+    with ros_context() as ros:
+        with node_set(ros, params, ('controller',)) as (client, _):
+            records, refused = collect_records(client)
+            plant = TestPlant(client.node, config, 'lockstep')
+            assert client.spin_until(plant.connected, 20.0), client.logs()
+            plant.send_sample()
+            plant.poll()
+            ok, reply = client.trigger('controller/start_trial')
+            assert ok, reply
+            assert spin_until(client.ros, lambda: records or refused, 20.0, 0.02,
+                              plant.poll), client.logs()
+            plant.close()
+            plant = TestPlant(client.node, config, 'lockstep')  # from sample 0 again
+            assert client.spin_until(plant.connected, 20.0), client.logs()
+            ok, reply = client.trigger('controller/start_trial')  # before its first sample
+            assert ok, reply
+            started = time.monotonic()
+            plant.send_sample()
+            plant.poll()
+            assert spin_until(client.ros, lambda: len(records) + len(refused) > 1, 10.0, 0.02,
+                              plant.poll), client.logs()
+            waited = time.monotonic() - started
+            # The controller follows the new plant: the next trial runs on it.
+            ok, reply = client.trigger('controller/start_trial')
+            assert ok, reply
+            assert spin_until(client.ros, lambda: len(records) + len(refused) > 2, 20.0, 0.02,
+                              plant.poll), client.logs()
+            plant.close()
+    assert not refused, refused
+    first, raced, third = records
+    assert not first.meta['aborted'], first.meta
+    assert raced.meta['aborted'], raced.meta
+    assert raced.meta['abort_reason'].startswith('plant restarted'), raced.meta
+    assert waited < 0.5 * stall, waited
+    assert not third.meta['aborted'], (third.meta.get('abort_reason'), third.meta)
+    assert third.meta['samples'] == first.meta['samples']

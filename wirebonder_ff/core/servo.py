@@ -381,10 +381,20 @@ class ServoController:
         if self._k < self._n and not self.homing_active:
             self._meta['lost'] += int(n)
 
-    def stall(self):
-        """End the running trial now: its encoder samples stopped coming."""
+    def stall(self, reason='stalled: no encoder samples (is the plant running?)'):
+        """
+        End the running trial now, without the abort ramp.
+
+        Parameters
+        ----------
+        reason : str
+            ``meta['abort_reason']``: by default its encoder samples stopped
+            coming; the controller also ends a trial this way when the plant was
+            restarted under it.
+
+        """
         if self.active:
-            self._meta['abort_reason'] = 'stalled: no encoder samples (is the plant running?)'
+            self._meta['abort_reason'] = reason
             self._home_k = len(self._home)
             self._abort(self.last_command)
             self._ramp = 0

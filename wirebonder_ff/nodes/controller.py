@@ -110,6 +110,7 @@ class ControllerNode(Node):
         self.last_answered = -1
         self.pending = None  # newest unanswered encoder sample (lockstep, idle)
         self._check_applied = None  # (stamp_ns, u) of the last recorded sample
+        self._trial_first_stamp = None  # stamp of the running trial's first sample [ns]
         self.out_of_order = 0
         self.clipped_total = 0
         self.stats = LoopStatistics()
@@ -178,6 +179,7 @@ class ControllerNode(Node):
                 'theta': list(values['feedforward.theta']), 'phi': values['feedforward.phi']}
         self.servo.begin_trial(r, f, meta)
         self._trial_start = time.monotonic()
+        self._trial_first_stamp = None
         if self.pending is not None:  # lockstep: answer the sample the plant waits on
             msg, self.pending = self.pending, None
             self._on_encoder(msg)
@@ -200,6 +202,9 @@ class ControllerNode(Node):
             self._check_applied = None
             if len(msg.effort) and msg.effort[0] != check[1]:
                 self.servo.count_late()
+        first = self._trial_first_stamp
+        if self.servo.active and first is not None and t_ns < first:
+            self._plant_restarted(t_ns)  # the trial ran on the old plant's last sample
         if t_ns < self.last_stamp - 1 and not self.servo.active:
             # Time went back while idle: the plant was restarted. Follow it.
             self.get_logger().warning(
@@ -223,6 +228,8 @@ class ControllerNode(Node):
             return
         y = msg.position[0] if len(msg.position) else math.nan
         in_trial = servo.active
+        if in_trial and self._trial_first_stamp is None:
+            self._trial_first_stamp = t_ns
         recording = servo.recording
         k = servo.sample_in_trial
         u = servo.step(y)
@@ -235,6 +242,21 @@ class ControllerNode(Node):
                 self._monitor_sample(k)
             if not servo.active:
                 self._finish_trial()
+
+    def _plant_restarted(self, t_ns):
+        """
+        End the running trial at once: a stamp older than its first sample came.
+
+        The plant was restarted (its time starts from 0 again) just before the
+        trial started, so the trial answered the old plant's last sample. Older
+        stamps newer than the trial's first are out of order and ignored instead.
+        """
+        self.servo.stall(f'plant restarted: encoder time went back to {t_ns * 1e-9:.6f} s, '
+                         f'before the trial\'s first sample at '
+                         f'{self._trial_first_stamp * 1e-9:.6f} s')
+        self.get_logger().error(f'trial {self.trial_id} aborted: the plant was restarted')
+        self._trial_first_stamp = None
+        self._finish_trial()
 
     def _poll(self):
         """Take and answer waiting encoder samples (realtime); True if any."""
