@@ -252,7 +252,7 @@ class ControllerNode(Node):
         stamps newer than the trial's first are out of order and ignored instead.
         """
         self.servo.stall(f'plant restarted: encoder time went back to {t_ns * 1e-9:.6f} s, '
-                         f'before the trial\'s first sample at '
+                         'before the first sample of the trial at '
                          f'{self._trial_first_stamp * 1e-9:.6f} s')
         self.get_logger().error(f'trial {self.trial_id} aborted: the plant was restarted')
         self._trial_first_stamp = None
