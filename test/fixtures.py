@@ -15,7 +15,7 @@ from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.plant import HammersteinPlant, PlantParameters
 from wirebonder_ff.core.servo import ServoController
 from wirebonder_ff.core.simulated_backend import SimulationBackend
-from wirebonder_ff.core.trials import run_trial
+from wirebonder_ff.core.trials import CommandDelay, run_trial
 
 __all__ = ['small_config', 'noise_floor', 'TWO_MOVES', 'shared_learner', 'learning_case']
 
@@ -43,7 +43,8 @@ def noise_floor(config, seed=12345, samples=None):
     controller = ServoController(DiscreteFeedback.from_gains(config.gains, ts), c['u_max'],
                                  math.inf)
     n = samples or int(math.ceil(config.task.duration() / ts)) + 1
-    rec = run_trial(HammersteinPlant(params), controller, np.zeros(n), np.zeros(n))
+    rec = run_trial(HammersteinPlant(params), controller, np.zeros(n), np.zeros(n),
+                    delay=CommandDelay(c['servo.delay_samples']))
     return rec.rms_error
 
 
@@ -75,7 +76,8 @@ def shared_learner(nominal_model, wf_relative=1e-6, **kwargs):
 
 
 def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
-                  mass_error=None, error_limit=2e-3, trials=10, fit=True, guard=True):
+                  mass_error=None, error_limit=2e-3, trials=10, fit=True, guard=True,
+                  delay_samples=None):
     """
     NOILC (and the Wiener fit) on the two-move task for one variation of the plant.
 
@@ -96,6 +98,8 @@ def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
         Run the control-relevant fit on the result.
     guard : bool
         Keep the learner's divergence guard (rollback); False disables it.
+    delay_samples : int or None
+        The loop delay ``servo.delay_samples``; None keeps the default.
 
     Returns
     -------
@@ -114,7 +118,9 @@ def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
     model_mass = 0.93 * mass if mass_error is None else m * (1.0 + mass_error)
     learner_params = {'model.mass': model_mass, 'model.motor_constant': 14.6 * motor_constant,
                       'model.damping': 2.5}
-    cfg = small_config(dict(TWO_MOVES, error_limit=error_limit), plant, learner_params)
+    loop = {} if delay_samples is None else {'servo.delay_samples': delay_samples}
+    cfg = small_config(dict(TWO_MOVES, error_limit=error_limit, **loop), dict(plant, **loop),
+                       learner_params)
     backend = SimulationBackend(cfg)
     learner = shared_learner(cfg.nominal_model, **({} if guard else
                                                    {'divergence_factor': math.inf}))
@@ -130,7 +136,7 @@ def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
            'events': list(learner.events)}
     if fit:
         truth_theta2 = m / kf
-        w = learner.fit(backend.sample_time, backend.gains)
+        w = learner.fit(backend.sample_time, backend.gains, backend.delay_samples)
         out.update(phi=w.phi / i_max, theta2=float(w.theta[1]) / truth_theta2,
                    phi_std=w.std.get('phi', math.nan) / w.phi,
                    phi_over_peak=w.phi / out['peak_f'], clipped=w.clipped,

@@ -215,13 +215,22 @@ def test_solver_refuses_bad_weights(kwargs, match):
         NoilcSolver(process_sensitivity('ki0'), **kwargs)
 
 
-def test_predicted_error_matches_the_next_trial_for_an_exact_linear_model():
-    """Sign conventions end to end: with SP_hat = SP the prediction is the next error."""
-    cfg = small_config(TWO_MOVES, {'noise_std': 0.0, 'encoder_resolution': 0.0, 'i_max': 1e6},
+@pytest.mark.parametrize('delay', [0, 1, 3])
+def test_predicted_error_matches_the_next_trial_for_an_exact_linear_model(delay):
+    """
+    Sign conventions end to end: with SP_hat = SP the prediction is the next error.
+
+    With a loop delay d the core loop applies u_k over [t_k+d, t_k+d+1] and SP_hat
+    has z^-d: the prediction holds as tightly for every d.
+    """
+    loop = {'servo.delay_samples': delay}
+    cfg = small_config(dict(TWO_MOVES, **loop),
+                       {'noise_std': 0.0, 'encoder_resolution': 0.0, 'i_max': 1e6, **loop},
                        {'model.mass': 0.9, 'model.motor_constant': 15.0,
                         'model.damping': 3.0})
     backend = SimulationBackend(cfg)
-    sp = ProcessSensitivity.from_models(cfg.nominal_model, cfg.gains)
+    assert backend.delay_samples == delay
+    sp = ProcessSensitivity.from_models(cfg.nominal_model, cfg.gains, delay)
     s = NoilcSolver(sp, 1e-2, end_samples=backend.settle_samples)
     rec = backend.run(FeedforwardSpec('none'))
     e0 = np.max(np.abs(rec.e))

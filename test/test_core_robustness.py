@@ -18,6 +18,13 @@ cases below):
   trials, with a transient rms growth on the way.
 - the feedback-only first trial exceeds the default 2 mm error limit when the
   stage needs more than ~0.7 of i_max: the learner refuses to start.
+
+These limits were measured in the loop without loop delay (``servo.delay_samples``
+0, the lockstep loop before issue 11) and the cases pin it. At the default d = 1
+(measured once, not re-tuned): depth 0.6 already aborts the feedback-only first
+trial at 2 mm, model mass -20 % reaches 1.52 x the floor in 10 trials, mass 0.5x
+ends 1.1 x above its best trial at the floor (a keep-best event), and the linear
+theta2 is no longer monotonic in the depth at depth 0.02; the others hold.
 """
 
 import functools
@@ -28,12 +35,13 @@ from wirebonder_ff.core.learning import LearningError
 
 pytestmark = pytest.mark.slow
 
+NO_LOOP_DELAY = 0  # the loop these limits were measured in (see the module docstring)
 WIDE_LIMIT = 0.05  # m: error limit that lets a feedback-only trial in deep saturation run
 
 
 @functools.lru_cache(maxsize=None)
 def case(**kwargs):
-    return learning_case(**kwargs)
+    return learning_case(**kwargs, delay_samples=NO_LOOP_DELAY)
 
 
 def cached(kwargs):
@@ -116,7 +124,7 @@ def test_negligible_saturation_makes_phi_unidentifiable(i_max):
 def test_feedback_only_first_trial_beyond_the_error_limit_is_refused():
     """Depth 0.7: the first NOILC trial (no feedforward) exceeds the 2 mm error limit."""
     with pytest.raises(LearningError, match='aborted'):
-        learning_case(i_max=7.0, trials=1, fit=False)
+        learning_case(i_max=7.0, trials=1, fit=False, delay_samples=NO_LOOP_DELAY)
 
 
 @pytest.mark.parametrize('mass_error', [-0.3])
@@ -130,5 +138,6 @@ def test_large_model_error_slows_noilc(mass_error):
 
 def test_divergence_guard_lets_a_converging_noilc_finish():
     """+25 % mass error: with the ramped end window NOILC converges without a rollback."""
-    out = learning_case(mass_error=0.25, trials=30, fit=False)
+    out = learning_case(mass_error=0.25, trials=30, fit=False,
+                        delay_samples=NO_LOOP_DELAY)
     assert min(out['ratio'][:11]) <= 1.5

@@ -222,3 +222,23 @@ def test_trial_record_rows():
     assert rec.rms_error == pytest.approx(math.sqrt(np.mean(signals[2] ** 2)))
     with pytest.raises(AttributeError):
         rec.z
+
+
+def test_command_delay_applies_u_k_from_sample_k_plus_d():
+    from wirebonder_ff.core.trials import CommandDelay
+    u = np.arange(1.0, 9.0)
+    for d in (0, 1, 3):
+        line = CommandDelay(d)
+        applied = [line.push(v) for v in u]
+        assert applied == [0.0] * d + list(u[:u.size - d])
+    with pytest.raises(ValueError, match='delay_samples'):
+        CommandDelay(-1)
+
+
+def test_realtime_refuses_no_loop_delay():
+    from fixtures import small_config
+    loop = {'mode': 'realtime', 'servo.delay_samples': 0}
+    with pytest.raises(ValueError, match='cannot run in realtime'):
+        small_config(dict(loop), dict(loop))
+    with pytest.raises(ValueError, match='delay_samples of plant_simulator'):
+        small_config({'servo.delay_samples': 2}, {'servo.delay_samples': 1})

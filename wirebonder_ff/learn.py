@@ -161,7 +161,8 @@ def fit_noilc(records, config):
     learner.reference = record.r.copy()
     learner.feedforward = record.f.copy()
     learner.task_id = record.meta.get('task_id')
-    wiener = learner.fit(config.plant.sample_time, config.gains)
+    wiener = learner.fit(config.plant.sample_time, config.gains,
+                         config['controller']['servo.delay_samples'])
     finite = math.isfinite(wiener.phi)
     return {'feedforward': {'mode': 'wiener' if finite else 'linear',
                             'theta': [float(v) for v in wiener.theta],

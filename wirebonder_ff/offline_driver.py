@@ -59,7 +59,8 @@ class OfflineDriver:
 
     def fit(self):
         """Fit the Wiener and the linear feedforward on the last NOILC result."""
-        wiener = self.learner.fit(self.backend.sample_time, self.backend.gains)
+        wiener = self.learner.fit(self.backend.sample_time, self.backend.gains,
+                                  self.backend.delay_samples)
         return {name: {**fit.as_dict(), 'grid': fit.grid}
                 for name, fit in (('wiener', wiener), ('linear', self.learner.linear))}
 

@@ -262,7 +262,8 @@ def _training_trials(config, driver, noilc, fits):
 
 def _landscape(config, noilc, wiener):
     """Return the cost landscape over (phi, theta2) at the optimal theta1 (Fig. 6)."""
-    sp = ProcessSensitivity.from_models(config.nominal_model, config.gains)
+    sp = ProcessSensitivity.from_models(config.nominal_model, config.gains,
+                                        config['controller']['servo.delay_samples'])
     f, r = noilc['feedforward'], noilc['reference']
     peak = float(np.max(np.abs(f)))
     n = config['reproduce']['landscape.points']

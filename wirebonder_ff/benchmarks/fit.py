@@ -173,7 +173,8 @@ def bench_fit(samples, grid=200, zoom=51, repeats=1, config_path=DEFAULT_CONFIG,
     if samples < 100:
         raise ValueError('--samples must be >= 100')
     cfg = load_config(config_path)
-    sp = ProcessSensitivity.from_models(cfg.nominal_model, cfg.gains)
+    sp = ProcessSensitivity.from_models(cfg.nominal_model, cfg.gains,
+                                        cfg['controller']['servo.delay_samples'])
     r, f_target, truth = fit_data(cfg, samples, seed)
     grid_points = cfg['ilc_learner']['fit.grid_points']
     progress(f'fit: {samples} samples (the training task repeated), truth theta '

@@ -63,7 +63,8 @@ def noilc_solver(config_path):
                                  wf_relative=learner_cfg['ilc.wf_relative'],
                                  we=learner_cfg['ilc.we'])
     ts = cfg.nominal_model.sample_time
-    _, solver = learner.model(ts, cfg.gains, cfg.task.settle_samples(ts))
+    _, solver = learner.model(ts, cfg.gains, cfg.task.settle_samples(ts),
+                              cfg['controller']['servo.delay_samples'])
     return solver
 
 

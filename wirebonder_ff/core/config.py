@@ -23,7 +23,7 @@ from .servo import HomingSpec, ServoController
 
 __all__ = ['ParameterSpec', 'PARAMETERS', 'check_value', 'node_defaults', 'Config',
            'load_config', 'config_from_dict', 'gains_from', 'homing_from', 'servo_from',
-           'nominal_model_from', 'task_from']
+           'nominal_model_from', 'task_from', 'check_loop_delay']
 
 
 @dataclass(frozen=True)
@@ -100,6 +100,9 @@ PARAMETERS = {
         _p('delay_samples', 0, 'transport delay of the command inside the drive [samples]',
            0, 1000),
         _p('servo_rate_hz', 2000.0, 'servo (sample) rate [Hz]', 10.0, 1e5),
+        _p('servo.delay_samples', 1, 'loop delay d from y_k to the application of its '
+           'command [samples] (equal in plant_simulator and controller; realtime needs >= 1)',
+           0, 100),
         _p('mode', 'lockstep', 'lockstep (deterministic) or realtime (wall clock)',
            choices=_MODES),
         _p('seed', 1, 'seed of the encoder noise', 0, 2 ** 31 - 1),
@@ -115,6 +118,9 @@ PARAMETERS = {
     'controller': (
         _p('servo_rate_hz', 2000.0, 'servo rate [Hz], equal to the plant', 10.0, 1e5),
         _p('mode', 'lockstep', 'lockstep or realtime, equal to the plant', choices=_MODES),
+        _p('servo.delay_samples', 1, 'loop delay d from y_k to the application of its '
+           'command [samples] (equal in plant_simulator and controller; realtime needs >= 1)',
+           0, 100),
         _p('feedback.kp', 2842.446, 'PID proportional gain [A/m]', 0.0, 1e9),
         _p('feedback.ki', 107157.69, 'PID integral gain [A/(m s)]', 0.0, 1e12),
         _p('feedback.kd', 20.10619, 'PID derivative gain [A s/m]', 0.0, 1e6),
@@ -447,6 +453,12 @@ def config_from_dict(data, source='<dict>'):
     if mode_p != mode_c:
         raise ValueError(f'{source}: mode of plant_simulator ({mode_p}) and controller '
                          f'({mode_c}) differ')
+    check_loop_delay(values['plant_simulator'], source)
+    d_p = values['plant_simulator']['servo.delay_samples']
+    d_c = values['controller']['servo.delay_samples']
+    if d_p != d_c:
+        raise ValueError(f'{source}: servo.delay_samples of plant_simulator ({d_p}) and '
+                         f'controller ({d_c}) differ')
     try:
         cfg.plant, cfg.gains, cfg.task, cfg.feedforward, cfg.nominal_model
         task_from(values['reproduce'], 'flexibility.')
@@ -454,6 +466,26 @@ def config_from_dict(data, source='<dict>'):
     except ValueError as err:
         raise ValueError(f'{source}: {err}') from None
     return cfg
+
+
+def check_loop_delay(values, source='parameters'):
+    """
+    Refuse a loop delay the mode cannot run.
+
+    In realtime a command answers a sample that was already published, so it can
+    be applied from the next deadline on at the earliest: ``servo.delay_samples``
+    must be >= 1 there (0 is the lockstep loop of before, which has no wall clock).
+
+    Raises
+    ------
+    ValueError
+        If ``mode`` is realtime and ``servo.delay_samples`` is 0.
+
+    """
+    if values['mode'] == 'realtime' and values['servo.delay_samples'] < 1:
+        raise ValueError(f'{source}: servo.delay_samples = 0 cannot run in realtime: the '
+                         'command answering y_k arrives after t_k, so it is applied from '
+                         'the next deadline on at the earliest (use >= 1)')
 
 
 def _flatten(params, prefix=''):

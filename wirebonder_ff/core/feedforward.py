@@ -14,7 +14,7 @@ import numpy as np
 
 from .wiener import feedforward_basis, feedforward_operator, wiener_feedforward
 
-__all__ = ['FEEDFORWARD_MODES', 'FeedforwardSpec', 'compute_feedforward']
+__all__ = ['FEEDFORWARD_MODES', 'FeedforwardSpec', 'preview', 'compute_feedforward']
 
 FEEDFORWARD_MODES = ('none', 'linear', 'wiener', 'ilc')
 
@@ -56,7 +56,40 @@ class FeedforwardSpec:
             raise ValueError(f'feedforward.phi = {self.phi!r} must be finite and > 0')
 
 
-def compute_feedforward(spec, r, sample_time):
+def preview(r, delay_samples):
+    """
+    Advance a reference by the loop delay: ``r[k + d]``, the last value held.
+
+    The servo applies the command of sample k over ``[t_k+d, t_k+d+1]``
+    (``servo.delay_samples`` = d), so a model feedforward ``F(theta) r`` is
+    computed from the reference d samples ahead; without it the best theta
+    of a delayed loop is biased (about 1 % in theta2 at d = 1, 2 kHz).
+
+    Parameters
+    ----------
+    r : numpy.ndarray
+        Reference [m], shape ``(N,)``.
+    delay_samples : int
+        d >= 0.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``r`` itself for d = 0, else a new array.
+
+    """
+    d = int(delay_samples)
+    r = np.asarray(r, dtype=float)
+    if d <= 0 or r.size == 0:
+        return r
+    out = np.empty_like(r)
+    m = max(r.size - d, 0)
+    out[:m] = r[d:d + m]
+    out[m:] = r[-1]
+    return out
+
+
+def compute_feedforward(spec, r, sample_time, delay_samples=0):
     """
     Compute the feedforward signal of a trial.
 
@@ -68,6 +101,10 @@ def compute_feedforward(spec, r, sample_time):
         Reference [m], shape ``(N,)``.
     sample_time : float
         Ts [s].
+    delay_samples : int
+        The loop delay d: ``linear`` and ``wiener`` act on :func:`preview`
+        ``(r, d)``; a learned ``ilc`` signal is taken as it is (NOILC learns
+        it through a model that includes the delay).
 
     Returns
     -------
@@ -87,7 +124,7 @@ def compute_feedforward(spec, r, sample_time):
         if not np.all(np.isfinite(f)):
             raise ValueError('feedforward.signal must be finite')
         return f.copy(), 0
-    basis = feedforward_basis(r, sample_time)
+    basis = feedforward_basis(preview(r, delay_samples), sample_time)
     if spec.mode == 'linear':
         return feedforward_operator(spec.theta, basis), 0
     return wiener_feedforward(spec.theta, spec.phi, basis)

@@ -7,6 +7,8 @@ and ILC-BF against a *trial backend*: any object with
 
 - ``sample_time`` [s] and ``gains`` (PidGains of the controller),
 - ``settle_samples`` (the task's final rest, where NOILC keeps f at zero),
+- ``delay_samples`` (the loop delay d, ``servo.delay_samples``: SP_hat includes
+  z^-d; a backend without it has d = 0),
 - ``run(spec)`` returning a :class:`~wirebonder_ff.core.trials.TrialRecord`
   of one trial of the backend's current task with feedforward ``spec``.
 
@@ -22,7 +24,7 @@ import math
 import numpy as np
 
 from .config import nominal_model_from
-from .feedforward import FeedforwardSpec
+from .feedforward import FeedforwardSpec, preview
 from .ilc_bf import IlcBfResult, run_ilc_bf
 from .noilc import NoilcSolver
 from .sensitivity import ProcessSensitivity
@@ -98,6 +100,7 @@ class FeedforwardLearner:
         self.grid_points = grid_points
         self.ilc_bf_w_relative = ilc_bf_w_relative
         self._models = {}
+        self.delay_samples = 0  # the loop delay of the last run_ilc backend
         self.reset()
 
     @staticmethod
@@ -209,18 +212,24 @@ class FeedforwardLearner:
                                             rms_error=res.get('rms_error', []),
                                             phi=math.inf if phi is None else float(phi))
 
-    def process_sensitivity(self, sample_time, gains):
-        """Return the (cached) SP_hat of the nominal model with a controller."""
-        key = ('sp', self.nominal_model, sample_time, gains)
+    def process_sensitivity(self, sample_time, gains, delay_samples=0):
+        """
+        Return the (cached) SP_hat of the nominal model with a controller.
+
+        ``delay_samples`` is the loop delay d of the servo loop
+        (``servo.delay_samples``, a known parameter of the controller, read by
+        the backend): SP_hat includes z^-d.
+        """
+        key = ('sp', self.nominal_model, sample_time, gains, int(delay_samples))
         if key not in self._models:
             nominal = replace(self.nominal_model, servo_rate_hz=1.0 / sample_time)
             self._models = {k: v for k, v in self._models.items() if k[0] != 'sp'}
-            self._models[key] = ProcessSensitivity.from_models(nominal, gains)
+            self._models[key] = ProcessSensitivity.from_models(nominal, gains, delay_samples)
         return self._models[key]
 
-    def model(self, sample_time, gains, end_samples=0):
+    def model(self, sample_time, gains, end_samples=0, delay_samples=0):
         """Return the (cached) SP_hat and NOILC solver for a controller."""
-        sp = self.process_sensitivity(sample_time, gains)
+        sp = self.process_sensitivity(sample_time, gains, delay_samples)
         key = ('noilc', id(sp), self.wf_relative, self.we, end_samples)
         if key not in self._models:
             self._models = {k: v for k, v in self._models.items() if k[0] != 'noilc'}
@@ -257,7 +266,9 @@ class FeedforwardLearner:
             Rms error of every trial [m].
 
         """
-        sp, solver = self.model(backend.sample_time, backend.gains, backend.settle_samples)
+        self.delay_samples = _loop_delay(backend)
+        sp, solver = self.model(backend.sample_time, backend.gains, backend.settle_samples,
+                                self.delay_samples)
         run = _NoilcRun(sp=sp, solver=solver, f=self.next_feedforward if keep else None,
                         prior=list(self.noilc_rms) if keep else [], keep=keep,
                         progress=progress)
@@ -351,9 +362,12 @@ class FeedforwardLearner:
         if not np.all(np.isfinite(rec.signals)):
             raise LearningError('the trial record has non-finite values')
 
-    def fit(self, backend_sample_time, gains):
+    def fit(self, backend_sample_time, gains, delay_samples=None):
         """
         Control-relevant fit on the last NOILC result (and the linear fit).
+
+        ``delay_samples``: the loop delay d of the backend (its ``delay_samples``);
+        None: that of the backend of the last :meth:`run_ilc` (0 before any).
 
         Returns
         -------
@@ -363,10 +377,12 @@ class FeedforwardLearner:
         """
         if self.feedforward is None:
             raise LearningError('no NOILC result to fit: call run_ilc first')
-        sp = self.process_sensitivity(backend_sample_time, gains)
-        self.linear = fit_linear(sp, self.feedforward, self.reference)
-        self.wiener = fit_wiener(sp, self.feedforward, self.reference,
-                                 grid_points=self.grid_points)
+        if delay_samples is None:
+            delay_samples = self.delay_samples
+        sp = self.process_sensitivity(backend_sample_time, gains, delay_samples)
+        r = preview(self.reference, delay_samples)  # the servo's F(theta) acts on it
+        self.linear = fit_linear(sp, self.feedforward, r)
+        self.wiener = fit_wiener(sp, self.feedforward, r, grid_points=self.grid_points)
         return self.wiener
 
     def run_ilc_bf(self, backend, trials, mode='wiener', progress=None):
@@ -393,7 +409,7 @@ class FeedforwardLearner:
         fit = self.wiener if mode == 'wiener' else self.linear
         if fit is None:
             raise LearningError(f'no {mode} fit yet: call fit_wiener first')
-        sp = self.process_sensitivity(backend.sample_time, backend.gains)
+        sp = self.process_sensitivity(backend.sample_time, backend.gains, _loop_delay(backend))
         phi = fit.phi if mode == 'wiener' else math.inf
         ff_mode = 'wiener' if math.isfinite(phi) else 'linear'
         reference = {}
@@ -408,10 +424,16 @@ class FeedforwardLearner:
 
         # The reference comes with the first record: learn from it.
         first = runner(fit.theta)
-        result = run_ilc_bf(_Replay(first, runner), sp, first.r, fit.theta, trials, phi=phi,
+        result = run_ilc_bf(_Replay(first, runner), sp, preview(first.r, _loop_delay(backend)),
+                            fit.theta, trials, phi=phi,
                             w_relative=self.ilc_bf_w_relative, progress=progress)
         self.ilc_bf[mode] = result
         return result
+
+
+def _loop_delay(backend):
+    """Return the loop delay d of a backend [samples] (0 for one without the attribute)."""
+    return int(getattr(backend, 'delay_samples', 0))
 
 
 class _Replay:

@@ -17,7 +17,43 @@ from scipy.signal import sosfilt, sosfreqz, tf2ss, zpk2sos
 from .feedback import pid_transfer_function
 from .plant import discrete_model
 
-__all__ = ['closed_loop_process_sensitivity', 'StateSpaceFilter', 'ProcessSensitivity']
+__all__ = ['delayed_input', 'closed_loop_process_sensitivity', 'StateSpaceFilter',
+           'ProcessSensitivity']
+
+
+def delayed_input(plant_ss, delay_samples):
+    """
+    Put a delay of d samples in front of a discrete plant, as d shift states.
+
+    Parameters
+    ----------
+    plant_ss : tuple of numpy.ndarray
+        ``(Ap, Bp, Cp, Dp)``.
+    delay_samples : int
+        d >= 0 (the loop delay ``servo.delay_samples``).
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        ``P z^-d`` with state ``[plant state, u_k-d, ..., u_k-1]``; the plant
+        itself for d = 0.
+
+    """
+    d = int(delay_samples)
+    if d != delay_samples or d < 0:
+        raise ValueError(f'delay_samples = {delay_samples!r} must be an integer >= 0')
+    ap, bp, cp, dp = (np.atleast_2d(np.asarray(m, dtype=float)) for m in plant_ss)
+    if d == 0:
+        return ap, bp, cp, dp
+    n = ap.shape[0]
+    a = np.zeros((n + d, n + d))
+    a[:n, :n] = ap
+    a[:n, n:n + 1] = bp  # the oldest command drives the plant
+    a[n:n + d - 1, n + 1:] = np.eye(d - 1)  # shift towards the oldest
+    b = np.zeros((n + d, 1))
+    b[-1, 0] = 1.0
+    c = np.hstack([cp, np.zeros((cp.shape[0], d))])
+    return a, b, c, np.zeros_like(dp)
 
 
 def closed_loop_process_sensitivity(plant_ss, controller_tf):
@@ -170,7 +206,7 @@ class ProcessSensitivity(StateSpaceFilter):
         self.gain_scale = float(np.max(np.abs(h)))
 
     @classmethod
-    def from_models(cls, plant_params, gains):
+    def from_models(cls, plant_params, gains, delay_samples=0):
         """
         Build SP_hat from a nominal plant and PID gains.
 
@@ -180,6 +216,8 @@ class ProcessSensitivity(StateSpaceFilter):
             Nominal model (mass, motor constant, damping, servo rate, flex mode).
         gains : wirebonder_ff.core.feedback.PidGains
             Feedback gains.
+        delay_samples : int
+            The loop delay d (``servo.delay_samples``): SP_hat includes z^-d.
 
         Returns
         -------
@@ -188,12 +226,12 @@ class ProcessSensitivity(StateSpaceFilter):
 
         """
         ts = plant_params.sample_time
-        ss = closed_loop_process_sensitivity(discrete_model(plant_params),
-                                             pid_transfer_function(gains, ts))
+        plant = delayed_input(discrete_model(plant_params), delay_samples)
+        ss = closed_loop_process_sensitivity(plant, pid_transfer_function(gains, ts))
         return cls(*ss, sample_time=ts)
 
     @classmethod
-    def from_nominal(cls, model, gains):
+    def from_nominal(cls, model, gains, delay_samples=0):
         """
         Build SP_hat from a nominal model with any number of flexible modes.
 
@@ -203,6 +241,8 @@ class ProcessSensitivity(StateSpaceFilter):
             Nominal model (rigid body times its mode factors) and servo rate.
         gains : wirebonder_ff.core.feedback.PidGains
             Feedback gains.
+        delay_samples : int
+            The loop delay d (``servo.delay_samples``): SP_hat includes z^-d.
 
         Returns
         -------
@@ -212,7 +252,8 @@ class ProcessSensitivity(StateSpaceFilter):
 
         """
         ts = model.sample_time
-        ss = closed_loop_process_sensitivity(model.discrete(), pid_transfer_function(gains, ts))
+        plant = delayed_input(model.discrete(), delay_samples)
+        ss = closed_loop_process_sensitivity(plant, pid_transfer_function(gains, ts))
         return cls(*ss, sample_time=ts)
 
 

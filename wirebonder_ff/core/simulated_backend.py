@@ -33,8 +33,10 @@ class SimulationBackend:
         self.config = config
         self.sample_time = config.plant.sample_time
         self.gains = config.gains
+        self.delay_samples = config['controller']['servo.delay_samples']
         controller = servo_from(config['controller'], self.sample_time)
-        self.loop = ClosedLoop(HammersteinPlant(config.plant), controller, self.sample_time)
+        self.loop = ClosedLoop(HammersteinPlant(config.plant), controller, self.sample_time,
+                               self.delay_samples)
         self.set_task(config.task)
 
     def set_task(self, task):

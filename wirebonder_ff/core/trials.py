@@ -6,7 +6,10 @@ Trials: their record, and the closed loop of plant and servo controller that run
 :class:`~wirebonder_ff.core.plant.HammersteinPlant` sample by sample, in the
 same order as the node set in lockstep (the plant's reading ``y_k``, the
 controller's ``u_k``, the plant's advance to ``k + 1``), so the offline core and
-the nodes produce the same trials for the same seed.
+the nodes produce the same trials for the same seed. Between the two sits the
+loop delay (:class:`CommandDelay`, ``servo.delay_samples`` = d): the command
+answering ``y_k`` is applied over ``[t_k+d, t_k+d+1]``, in both node modes
+(realtime needs d >= 1: a command arrives after the sample it answers).
 """
 
 from dataclasses import dataclass, field
@@ -15,7 +18,42 @@ import numpy as np
 
 from .feedforward import compute_feedforward
 
-__all__ = ['TrialRecord', 'run_trial', 'ClosedLoop']
+__all__ = ['CommandDelay', 'TrialRecord', 'run_trial', 'ClosedLoop']
+
+
+class CommandDelay:
+    """
+    The loop delay: a ring buffer of d commands between controller and plant.
+
+    ``push(u_k)`` returns the command applied over ``[t_k, t_k+1]``, i.e.
+    ``u_k-d`` (zero before the first d commands: the amplifier is off). With
+    d = 0 it returns ``u_k``. No allocation per sample.
+
+    Parameters
+    ----------
+    delay_samples : int
+        d [samples], >= 0.
+
+    """
+
+    def __init__(self, delay_samples):
+        d = int(delay_samples)
+        if d != delay_samples or d < 0:
+            raise ValueError(f'delay_samples = {delay_samples!r} must be an integer >= 0')
+        self.delay_samples = d
+        self._line = [0.0] * d
+        self._index = 0
+
+    def push(self, u):
+        """Take the newest command u_k [A]; return the one applied now [A]."""
+        line = self._line
+        if not line:
+            return u
+        i = self._index
+        out = line[i]
+        line[i] = u
+        self._index = (i + 1) % len(line)
+        return out
 
 
 @dataclass
@@ -53,7 +91,7 @@ class TrialRecord:
         return float(np.sqrt(np.mean(e * e)))
 
 
-def run_trial(plant, controller, r, f, meta=None):
+def run_trial(plant, controller, r, f, meta=None, delay=None):
     """
     Simulate one trial sample by sample.
 
@@ -67,6 +105,8 @@ def run_trial(plant, controller, r, f, meta=None):
         Reference [m] and feedforward [A].
     meta : dict, optional
         Metadata for the record.
+    delay : CommandDelay, optional
+        The loop delay (its state carries over); None: no delay (d = 0).
 
     Returns
     -------
@@ -75,8 +115,13 @@ def run_trial(plant, controller, r, f, meta=None):
 
     """
     controller.begin_trial(r, f, meta)
-    while controller.active:
-        plant.advance(controller.step(plant.measurement))
+    if delay is None or not delay.delay_samples:
+        while controller.active:
+            plant.advance(controller.step(plant.measurement))
+    else:
+        push = delay.push
+        while controller.active:
+            plant.advance(push(controller.step(plant.measurement)))
     return controller.take_record()
 
 
@@ -92,13 +137,16 @@ class ClosedLoop:
         The controller.
     sample_time : float
         Ts [s].
+    delay_samples : int
+        The loop delay d [samples] (``servo.delay_samples``), >= 0.
 
     """
 
-    def __init__(self, plant, controller, sample_time):
+    def __init__(self, plant, controller, sample_time, delay_samples=0):
         self.plant = plant
         self.controller = controller
         self.sample_time = float(sample_time)
+        self.delay = CommandDelay(delay_samples)
         self.trials = 0
 
     def run(self, r, spec):
@@ -118,9 +166,9 @@ class ClosedLoop:
             The trial.
 
         """
-        f, clipped = compute_feedforward(spec, r, self.sample_time)
+        f, clipped = compute_feedforward(spec, r, self.sample_time, self.delay.delay_samples)
         self.trials += 1
         rec = run_trial(self.plant, self.controller, r, f,
-                        {'trial_id': self.trials, 'feedforward': spec.mode})
+                        {'trial_id': self.trials, 'feedforward': spec.mode}, self.delay)
         rec.meta['clipped'] = clipped
         return rec

@@ -82,7 +82,7 @@ def trial_inputs(values, sample_time):
     if spec.mode == 'ilc' and len(spec.signal) != r.size:
         raise ValueError(f'feedforward.signal has {len(spec.signal)} samples but the task '
                          f'has {r.size}')
-    f, clipped = compute_feedforward(spec, r, sample_time)
+    f, clipped = compute_feedforward(spec, r, sample_time, values['servo.delay_samples'])
     return task, r, f, clipped
 
 
@@ -109,7 +109,8 @@ class ControllerNode(Node):
         self.last_stamp = -1
         self.last_answered = -1
         self.pending = None  # newest unanswered encoder sample (lockstep, idle)
-        self._check_applied = None  # (stamp_ns, u) of the last recorded sample
+        self._check_applied = {}  # stamp_ns -> u of the recorded commands not yet applied
+        self._check_after = (self.values['servo.delay_samples'] + 1) * self.period_ns
         self._trial_first_stamp = None  # stamp of the running trial's first sample [ns]
         self.out_of_order = 0
         self.clipped_total = 0
@@ -197,11 +198,13 @@ class ControllerNode(Node):
         too late, realtime) is counted late (``meta['late']``).
         """
         t_ns = stamp_to_ns(msg.header.stamp)
-        check = self._check_applied
-        if check is not None and t_ns == check[0] + self.period_ns:
-            self._check_applied = None
-            if len(msg.effort) and msg.effort[0] != check[1]:
+        checks = self._check_applied
+        if checks:  # y_k reports the command applied over [t_k-1, t_k]: u of k - 1 - d
+            u_sent = checks.pop(t_ns - self._check_after, None)
+            if u_sent is not None and len(msg.effort) and msg.effort[0] != u_sent:
                 self.servo.count_late()
+            if len(checks) > 2 * self.values['servo.delay_samples'] + 4:
+                checks.clear()  # answers to samples the plant never reported on
         first = self._trial_first_stamp
         if self.servo.active and first is not None and t_ns < first:
             self._plant_restarted(t_ns)  # the trial ran on the old plant's last sample
@@ -235,7 +238,7 @@ class ControllerNode(Node):
         u = servo.step(y)
         self._publish_command(t_ns, u)
         if recording:
-            self._check_applied = (t_ns, u)  # did the plant apply it? (next sample)
+            self._check_applied[t_ns] = u  # did the plant apply it? (d + 1 samples on)
         self.stats.tick(time.monotonic())
         if in_trial:
             if self.values['monitoring.publish'] and recording:

@@ -82,6 +82,7 @@ class ControllerBackend:
         self.sample_time = None
         self.gains = None
         self.settle_samples = 0
+        self.delay_samples = 0
         self.task_id = None
 
     def _on_record(self, msg):
@@ -134,9 +135,9 @@ class ControllerBackend:
                                     '(twice, the second time with new clients)')
 
     def refresh(self):
-        """Read the controller's servo rate, gains and task settle time."""
+        """Read the controller's servo rate, gains, loop delay and task settle time."""
         names = ['servo_rate_hz', 'feedback.kp', 'feedback.ki', 'feedback.kd',
-                 'feedback.tau', 'task.settle']
+                 'feedback.tau', 'task.settle', 'servo.delay_samples']
         resp = self._call('get_parameters', GetParameters.Request(names=names))
         if len(resp.values) != len(names):
             raise ControllerUnavailable('the controller did not return its parameters')
@@ -144,6 +145,7 @@ class ControllerBackend:
         self.sample_time = 1.0 / values['servo_rate_hz']
         self.gains = gains_from(values)
         self.settle_samples = int(round(values['task.settle'] / self.sample_time))
+        self.delay_samples = int(values['servo.delay_samples'])  # the learner's SP_hat z^-d
 
     def set_parameters(self, values):
         """Set controller parameters atomically; raise LearningError if refused."""

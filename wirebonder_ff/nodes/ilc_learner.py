@@ -179,7 +179,8 @@ class IlcLearnerNode(Node):
         if self.learner.feedforward is None:
             raise LearningError('no NOILC data yet: call run_ilc first')
         self.backend.refresh()
-        fit = self.learner.fit(self.backend.sample_time, self.backend.gains)
+        fit = self.learner.fit(self.backend.sample_time, self.backend.gains,
+                               self.backend.delay_samples)
         self._save_state()
         self._write_learned_params('wiener', fit.theta, fit.phi)
         self.backend.set_parameters({'feedforward.mode': 'wiener',

@@ -29,8 +29,9 @@ _ALWAYS_READ_ONLY = {
                         'brake_damping', 'saturation.shape', 'saturation.table_current',
                         'saturation.table_force', 'friction.coulomb',
                         'friction.smoothing_velocity', 'force_ripple.amplitude',
-                        'force_ripple.period', 'current_loop.bandwidth_hz', 'delay_samples'},
-    'controller': {'mode', 'servo_rate_hz', 'realtime_priority'},
+                        'force_ripple.period', 'current_loop.bandwidth_hz', 'delay_samples',
+                        'servo.delay_samples'},
+    'controller': {'mode', 'servo_rate_hz', 'realtime_priority', 'servo.delay_samples'},
 }
 
 

@@ -8,17 +8,25 @@ out, ``current_command`` (sensor_msgs/JointState, effort[0] = u_k [A], stamp = t
 t_k it answers) in, ``clock`` (rosgraph_msgs/Clock, simulated time, lockstep with
 ``publish_clock``) and ``diagnostics`` out.
 
+The loop delay ``servo.delay_samples`` = d (both modes, equal to the controller's):
+the command answering y_k is applied over [t_k+d, t_k+d+1]
+(:class:`~wirebonder_ff.core.trials.CommandDelay`), so both modes run the same
+discrete loop, the one of the offline core.
+
 Modes (parameter ``mode``, fixed at start):
 
-- ``lockstep``: publish y_k, wait for the command stamped t_k, integrate to k + 1,
-  publish y_k+1. Deterministic: the same seed gives the same trials. While no
-  command comes, y_k is republished every ``heartbeat`` seconds (same stamp, same
-  value) so a late joiner or a lost message cannot stall the loop.
+- ``lockstep``: publish y_k, wait for the command stamped t_k, integrate to k + 1
+  with the command of d samples before, publish y_k+1. Deterministic: the same
+  seed gives the same trials. While no command comes, y_k is republished every
+  ``heartbeat`` seconds (same stamp, same value) so a late joiner or a lost
+  message cannot stall the loop.
 - ``realtime``: a loop on absolute deadlines of a monotonic clock (``next +=
-  Ts``, never a drifting timer) applies the newest command (zero-order hold) at
-  every sample; a sample whose command (stamped for the previous sample) has not
-  arrived by its deadline is counted late, and the newest command that did arrive
-  (an answer to an older sample) is held. The loop sleeps until the deadline,
+  Ts``, never a drifting timer) takes the newest command (zero-order hold) at
+  every deadline and applies it from there on (after d - 1 more samples: the
+  command answering y_k arrives after t_k, so d = 0 is refused); a sample
+  whose command (stamped for the previous sample) has not arrived by its
+  deadline is counted late, and the newest command that did arrive (an answer
+  to an older sample) is held. The loop sleeps until the deadline,
   then takes the commands directly from the subscription on the main thread (no
   executor wake-up per sample, no second Python thread competing for the
   interpreter), and runs the executor for services and timers in between. A
@@ -41,9 +49,10 @@ from sensor_msgs.msg import JointState
 from .executors import realtime_scheduling, run_node, take_with_info
 from .messages import ns_to_stamp, publish_status, servo_qos, stamp_to_ns
 from .parameters import check_overrides, declare_from_table, ParameterGuard
-from ..core.config import Config, node_defaults
+from ..core.config import check_loop_delay, Config, node_defaults
 from ..core.loop_statistics import LoopStatistics
 from ..core.plant import HammersteinPlant
+from ..core.trials import CommandDelay
 from ..processes import PLANT_SIMULATOR
 
 __all__ = ['PlantSimulatorNode', 'main']
@@ -57,6 +66,7 @@ class PlantSimulatorNode(Node):
         # Parameters.
         self.values = declare_from_table(self, 'plant_simulator')
         check_overrides(self, 'plant_simulator')
+        check_loop_delay(self.values, 'plant_simulator')
         ParameterGuard(self, 'plant_simulator', self.values)
         params = Config({'plant_simulator': self.values,
                          'controller': node_defaults('controller')}).plant
@@ -75,6 +85,8 @@ class PlantSimulatorNode(Node):
         self.stats = LoopStatistics()
         self._latest = None  # (stamp_ns, u, arrival monotonic) of the newest command
         self._applied = 0.0  # command applied over the last sample interval [A]
+        self._delay = CommandDelay(self.values['servo.delay_samples'])
+        self._held = 0.0  # realtime: the newest command at the last deadline [A]
         # Publishers / subscriptions.
         servo = MutuallyExclusiveCallbackGroup()
         qos = servo_qos(self.mode)
@@ -135,7 +147,7 @@ class PlantSimulatorNode(Node):
         if t_ns != expected:
             self.stale_commands += 1  # a duplicate or an answer to an old sample
             return
-        self._applied = self._command_value(msg)
+        self._applied = self._delay.push(self._command_value(msg))
         self.plant.advance(self._applied)
         self.stats.tick(time.monotonic())
         self._last_publish = time.monotonic()
@@ -176,12 +188,12 @@ class PlantSimulatorNode(Node):
         braked = False
         late = latest is None or latest[0] != self.plant.sample * self.period_ns
         if latest is not None:
-            self._applied = latest[1]  # zero-order hold of the newest command
+            self._held = latest[1]  # zero-order hold of the newest command
             if not late:  # from publishing y_k to receiving u_k, on the system clock
                 self.stats.latency((latest[3] - self._published_wall_ns) * 1e-9)
             elif now - latest[2] > self.values['command_timeout']:
                 braked = True  # the controller is gone: amplifier off, dynamic brake
-                self._applied = 0.0
+                self._held = 0.0
                 if not self.command_timeouts or self._latest is not self._timed_out:
                     self.get_logger().error('no command for more than command_timeout: '
                                             'current off, dynamic brake on')
@@ -189,6 +201,8 @@ class PlantSimulatorNode(Node):
                 self._timed_out = latest
         self.late_samples += late
         self.missed += late or overrun
+        # The newest command applies from this deadline on (d = 1), later for d > 1.
+        self._applied = 0.0 if braked else self._delay.push(self._held)
         self.plant.advance(self._applied, braked)
         self._publish_sample()
         self._next_deadline = deadline + period
