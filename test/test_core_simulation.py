@@ -70,7 +70,7 @@ def test_non_finite_measurement_holds_the_last_command(bad):
             ctrl.step(float(y))
     rec = ctrl.take_record()
     assert rec.meta['rejected'] == 3 and ctrl.rejected_total == 3
-    assert rec.signals.shape == (5, n)
+    assert rec.signals.shape == (6, n)
     assert np.all(np.isfinite(rec.signals))
     assert rec.u[10] == rec.u[9] and rec.u[11] == rec.u[9]
     assert rec.y[10] == rec.y[9]                 # last good reading recorded
@@ -96,7 +96,7 @@ def test_error_beyond_the_limit_aborts_and_ramps_to_zero():
     assert rec.meta['samples_run'] == 51
     assert 'error_limit' in rec.meta['abort_reason']
     assert rec.meta['trial_id'] == 7
-    assert rec.signals.shape == (5, 51)          # truncated at the aborting sample
+    assert rec.signals.shape == (6, 51)          # truncated at the aborting sample
     assert abs(rec.e[-1]) > 1e-4
     # After the abort the command ramps linearly from the last one to zero.
     u_abort = rec.u[-1]
@@ -167,7 +167,7 @@ def test_closed_loop_feedforward_modes():
     # The Wiener feedforward compensates the saturation: much smaller error.
     assert wie.rms_error < 0.2 * lin.rms_error < 0.2 * none.rms_error
     for rec in (none, lin, wie, ilc):
-        assert rec.signals.shape == (5, r.size)
+        assert rec.signals.shape == (6, r.size)
         assert_allclose(rec.e, rec.r - rec.y)
 
 
@@ -220,6 +220,9 @@ def test_trial_record_rows():
     rec = TrialRecord(signals=signals)
     assert_allclose(rec.r, signals[0]) and assert_allclose(rec.u, signals[4])
     assert rec.rms_error == pytest.approx(math.sqrt(np.mean(signals[2] ** 2)))
+    assert_allclose(rec.u_applied, signals[4])  # a record of before u_applied
+    six = TrialRecord(signals=np.arange(18.0).reshape(6, 3))
+    assert_allclose(six.u_applied, six.signals[5])
     with pytest.raises(AttributeError):
         rec.z
 

@@ -40,7 +40,8 @@ class CoreBackend:
     controller : dict, optional
         Controller parameters of the core's closed loop besides the short task.
     field : str
-        ``lost`` or ``late`` (commands the realtime controller sent too late).
+        ``lost`` or ``rejected`` (samples without a measurement), or ``late``
+        (commands the plant did not apply: corrected for, not refused).
 
     """
 
@@ -50,6 +51,7 @@ class CoreBackend:
         self.sample_time = self.core.sample_time
         self.gains = self.core.gains
         self.settle_samples = self.core.settle_samples
+        self.delay_samples = self.core.delay_samples
         self.lost_fraction = lost_fraction
         self.field = field
         self.on_trial = on_trial
@@ -111,7 +113,7 @@ def test_a_kill_during_a_trial_keeps_the_previous_trials_update(tmp_path):
     assert len(header['noilc_rms']) == 1, header['noilc_rms']
 
 
-@pytest.mark.parametrize('field', ['lost', 'late'])
+@pytest.mark.parametrize('field', ['lost', 'rejected'])
 def test_trials_with_lost_samples_are_run_but_not_learned_from(tmp_path, field):
     with ros_context() as ros:
         backend = CoreBackend(lost_fraction=(0.0, 0.05, 0.05, 0.0), field=field)
@@ -122,13 +124,27 @@ def test_trials_with_lost_samples_are_run_but_not_learned_from(tmp_path, field):
     assert len(reply['rms_error']) == 4
     events = reply['events']
     assert len(events) == 2 and all('not learned from' in e for e in events), events
-    assert events[0].startswith('trial 2: 4.7 % rejected, lost or late') and \
+    assert events[0].startswith('trial 2: 4.7 % rejected or lost') and \
         events[1].startswith('trial 3: '), events
     # The f of trial 2 is run again in trial 3 and in trial 4, then learned from.
     signals = [spec.signal for spec in backend.specs]
     assert backend.specs[0].mode == 'none' and signals[1] == signals[2] == signals[3]
     assert len(node.learner.noilc_rms) == 4
     assert node.learner.feedforward.tolist() == list(signals[3])
+
+
+def test_trials_with_late_commands_are_learned_from(tmp_path):
+    # Late commands are corrected for with the model (u_applied), not refused.
+    with ros_context() as ros:
+        backend = CoreBackend(lost_fraction=(0.0, 0.05, 0.05, 0.0), field='late')
+        node = learner_node(ros, tmp_path, backend, ilc__trials=4)
+        client = NodeClient(ros)
+        ok, reply = client.trigger('ilc_learner/run_ilc', timeout=60.0)
+    assert ok, reply
+    assert not [e for e in reply['events'] if 'not learned from' in e], reply['events']
+    signals = [spec.signal for spec in backend.specs]
+    assert len(set(signals[1:])) == 3, 'every trial was learned from'
+    assert len(node.learner.noilc_rms) == 4
 
 
 def test_run_ilc_with_no_trial_learned_from_replies_with_the_events(tmp_path):

@@ -163,8 +163,8 @@ PARAMETERS = {
         _p('ilc.wf_relative', 1e-6, 'robustness weight relative to we max|SP_hat|^2',
            1e-12, 1e6),
         _p('ilc.we', 1.0, 'error weight', 1e-12, 1e12),
-        _p('ilc.max_bad_fraction', 0.01, 'trials with more rejected, lost or late samples are not '
-           'learned from [-]', 0.0, 1.0),
+        _p('ilc.max_bad_fraction', 0.01, 'trials with more rejected or lost encoder samples '
+           'are not learned from (late commands are corrected for) [-]', 0.0, 1.0),
         _p('ilc.divergence_factor', 2.0, 'rms growth over the best trial that triggers a '
            'rollback [-]', 1.0, 1e6),
         _p('ilc_bf.trials', 6, 'ILC-BF trials per run_ilc_bf call', 1, 1000),
@@ -368,7 +368,8 @@ def servo_from(values, sample_time):
     """
     feedback = DiscreteFeedback.from_gains(gains_from(values), sample_time)
     return ServoController(feedback, values['u_max'], values['error_limit'],
-                           homing=homing_from(values, sample_time))
+                           homing=homing_from(values, sample_time),
+                           delay_samples=values.get('servo.delay_samples', 0))
 
 
 def nominal_model_from(values, servo_rate_hz=None):

@@ -425,9 +425,10 @@ class FrfEstimate:
 def _signals(record):
     sig = getattr(record, 'signals', record)
     sig = np.asarray(sig, dtype=float)
-    if sig.ndim != 2 or sig.shape[0] != 5:
-        raise IdentificationError(f'a record must have the rows r, y, e, f, u; got shape '
-                                  f'{sig.shape}')
+    if sig.ndim != 2 or sig.shape[0] not in (5, 6):
+        raise IdentificationError(f'a record must have the rows r, y, e, f, u (and '
+                                  f'u_applied); got shape {sig.shape}')
+    sig = sig[:5]
     meta = getattr(record, 'meta', {}) or {}
     if meta.get('aborted'):
         raise IdentificationError(f'excitation trial {meta.get("trial_id")} was aborted: '

@@ -24,10 +24,12 @@ import math
 import numpy as np
 
 from .config import nominal_model_from
+from .correction import bad_fraction, corrected_error
 from .feedforward import FeedforwardSpec, preview
 from .ilc_bf import IlcBfResult, run_ilc_bf
 from .noilc import NoilcSolver
 from .sensitivity import ProcessSensitivity
+from .trials import TrialRecord
 from .wiener import fit_linear, fit_wiener, WienerFit
 
 __all__ = ['LearningError', 'FeedforwardLearner']
@@ -79,7 +81,7 @@ class FeedforwardLearner:
     ilc_bf_w_relative : float
         ILC-BF robustness weight.
     max_bad_fraction : float
-        Trials with more rejected, lost or late samples than this are not learned from.
+        Trials with more rejected or lost samples than this are not learned from.
     divergence_factor : float
         Rms growth over the best trial that counts as divergence.
     max_rollbacks : int
@@ -242,8 +244,10 @@ class FeedforwardLearner:
         """
         NOILC trials on the backend's current task, with a divergence guard.
 
-        A trial whose fraction of rejected, lost or late samples exceeds
-        ``max_bad_fraction`` is not learned from (its f is run again). When the
+        A trial whose fraction of rejected or lost samples exceeds
+        ``max_bad_fraction`` is not learned from (its f is run again); late
+        commands are corrected for (:func:`~.correction.corrected_error`), lost
+        samples bridged. When the
         rms error grows beyond ``divergence_factor`` times the best so far, f is
         rolled back to the best one and wf_relative raised tenfold for the rest
         of the call; after ``max_rollbacks`` rollbacks the call stops with a
@@ -306,7 +310,8 @@ class FeedforwardLearner:
             self._roll_back(run, j, f'rms {rec.rms_error:.3g} m > {self.divergence_factor:g} x '
                                     f'best {run.best_rms:.3g} m')
             return
-        run.f = run.solver.update(rec.e, rec.f).f
+        # Late commands: learn from the error the trial would have had with them on time.
+        run.f = run.solver.update(corrected_error(rec, run.sp), rec.f).f
         self.next_feedforward = run.f
         run.report(j, rec)  # after the update: a saved state includes it
 
@@ -316,13 +321,12 @@ class FeedforwardLearner:
 
     def _skip_bad_trial(self, run, j, rec):
         """Tell whether trial ``j`` has too many bad samples to learn from (3 in a row stop)."""
-        bad = (rec.meta.get('rejected', 0) + rec.meta.get('lost', 0)
-               + rec.meta.get('late', 0)) / rec.r.size
+        bad = bad_fraction(rec)  # late commands are corrected for, not refused
         if bad <= self.max_bad_fraction:
             run.skipped = 0
             return False
         run.skipped += 1
-        self.events.append(f'trial {j + 1}: {100 * bad:.2g} % rejected, lost or late '
+        self.events.append(f'trial {j + 1}: {100 * bad:.2g} % rejected or lost '
                            'samples; not learned from')
         run.report(j, rec)
         if run.skipped >= 3:
@@ -420,7 +424,12 @@ class FeedforwardLearner:
             rec = backend.run(spec)
             self._check_record(rec)
             reference.setdefault('r', rec.r.copy())
-            return rec
+            e = corrected_error(rec, sp)  # late commands corrected for, as in NOILC
+            if np.shares_memory(e, rec.signals):
+                return rec
+            signals = rec.signals.copy()
+            signals[2] = e
+            return TrialRecord(signals=signals, meta=rec.meta)
 
         # The reference comes with the first record: learn from it.
         first = runner(fit.theta)

@@ -103,10 +103,15 @@ class ServoController:
         from where the stage is (after an abort): an unrecorded feedback-only
         move back to ``r[0]`` (:func:`~wirebonder_ff.core.reference.homing_reference`),
         then the trial. None: no homing.
+    delay_samples : int
+        The loop delay d (``servo.delay_samples``): the current the plant reports
+        with sample k was applied in place of the command of sample k - 1 - d,
+        recorded in the ``u_applied`` row.
 
     """
 
-    def __init__(self, feedback, u_max, error_limit=math.inf, ramp_samples=40, homing=None):
+    def __init__(self, feedback, u_max, error_limit=math.inf, ramp_samples=40, homing=None,
+                 delay_samples=0):
         if not (math.isfinite(u_max) and u_max > 0.0):
             raise ValueError(f'u_max = {u_max!r} must be finite and > 0')
         if not (error_limit > 0.0):
@@ -131,6 +136,7 @@ class ServoController:
         self.previous_measurement = 0.0
         self._home = []
         self._home_k = 0
+        self.delay_samples = int(delay_samples)
 
     def continue_from(self, previous):
         """
@@ -240,12 +246,13 @@ class ServoController:
         self._f = f.tolist()
         self._n = r.size
         self._k = 0
-        self._record = np.zeros((5, r.size))
+        self._record = np.zeros((6, r.size))
         self._record[0] = r
         self._record[3] = f
+        self._record[5] = np.nan  # u_applied: filled from the plant's reports
         self._meta = dict(meta or {})
         self._meta.update(samples=int(r.size), rejected=0, lost=0, late=0, aborted=False,
-                          saturated=0, homing_samples=0)
+                          saturated=0, homing_samples=0, lost_at=[])
         self._home, self._home_k = [], 0
         h = self.homing
         if h is not None and abs(self.last_measurement - r[0]) > h.threshold:
@@ -269,11 +276,13 @@ class ServoController:
         if self._record is None or self.active:
             return None
         signals = self._record[:, :self._n]
+        unknown = np.isnan(signals[5])  # no report (the trial's end, lost samples)
+        signals[5, unknown] = signals[4, unknown]
         self._record = None
         return TrialRecord(signals=signals, meta=self._meta)
 
     # -- the servo step ------------------------------------------------------------
-    def step(self, y):
+    def step(self, y, applied=None):
         """
         Compute the command for one encoder sample.
 
@@ -282,6 +291,10 @@ class ServoController:
         y : float
             Encoder reading y_k [m]. A non-finite reading is rejected: the last
             command is held and the sample counted.
+        applied : float, optional
+            The current the plant reports it applied over ``[t_k-1, t_k]`` [A]: in
+            place of the command of trial sample k - 1 - d; recorded in
+            ``u_applied``, and that sample counted late where it differs.
 
         Returns
         -------
@@ -289,6 +302,8 @@ class ServoController:
             Command u_k [A], finite and within ``u_max``.
 
         """
+        if applied is not None and self._record is not None:
+            self._note_applied(applied)
         y = float(y)
         if not math.isfinite(y):
             return self._step_reject()
@@ -301,6 +316,16 @@ class ServoController:
         if phase is ServoPhase.HOME:
             return self._step_home(y)
         return self._step_ramp(y)
+
+    def _note_applied(self, applied):
+        if self._k >= self._n or self._home_k < len(self._home):
+            return
+        j = self._k - 1 - self.delay_samples
+        if j >= 0 and math.isfinite(applied):
+            rec = self._record
+            rec[5, j] = applied
+            if applied != rec[4, j]:
+                self._meta['late'] += 1
 
     def _step_reject(self):
         self.rejected_total += 1
@@ -377,9 +402,24 @@ class ServoController:
             self._meta['late'] += 1
 
     def count_lost(self, n):
-        """Count encoder samples of the running trial that never arrived."""
+        """
+        Count encoder samples of the running trial that never arrived.
+
+        They keep their places in the record (so it stays aligned with the
+        plant's time): y held, the command held (what the plant applies without
+        a new one), indices in ``meta['lost_at']``. A trial whose last samples
+        were lost ends here (``active`` turns false).
+        """
         if self._k < self._n and not self.homing_active:
-            self._meta['lost'] += int(n)
+            n = min(int(n), self._n - self._k)
+            self._meta['lost'] += n
+            rec = self._record
+            for k in range(self._k, self._k + n):
+                rec[1, k] = self.last_measurement
+                rec[2, k] = self._r[k] - self.last_measurement
+                rec[4, k] = self.last_command
+                self._meta['lost_at'].append(k)
+            self._k += n
 
     def stall(self, reason='stalled: no encoder samples (is the plant running?)'):
         """

@@ -41,6 +41,7 @@ class CommandDelay:
         if d != delay_samples or d < 0:
             raise ValueError(f'delay_samples = {delay_samples!r} must be an integer >= 0')
         self.delay_samples = d
+        self.applied = 0.0  # the command applied over the last interval [A]
         self._line = [0.0] * d
         self._index = 0
 
@@ -48,26 +49,33 @@ class CommandDelay:
         """Take the newest command u_k [A]; return the one applied now [A]."""
         line = self._line
         if not line:
+            self.applied = u
             return u
         i = self._index
         out = line[i]
         line[i] = u
         self._index = (i + 1) % len(line)
+        self.applied = out
         return out
 
 
 @dataclass
 class TrialRecord:
     """
-    One trial: signals (rows r, y, e, f, u; shape ``(5, N)``) and metadata.
+    One trial: signals (rows r, y, e, f, u, u_applied; shape ``(6, N)``) and metadata.
 
     Attributes
     ----------
     signals : numpy.ndarray
-        ``[r, y, e, f, u]`` [m, m, m, A, A].
+        ``[r, y, e, f, u, u_applied]`` [m, m, m, A, A, A]: ``u_applied[k]`` is the
+        current the plant applied in place of ``u[k]`` (over ``[t_k+d, t_k+d+1]``,
+        as it reported it; ``u[k]`` where no report came). A record of 5 rows
+        (before u_applied) reads ``u_applied`` as ``u``.
     meta : dict
         ``trial_id``, ``task_id``, ``samples``, ``rejected`` (bad encoder samples),
-        ``lost`` (encoder samples that never arrived, realtime), ``aborted``
+        ``lost`` (encoder samples that never arrived, realtime; their indices in
+        ``lost_at``), ``late`` (samples whose command the plant did not apply),
+        ``aborted``
         (error limit or stall; ``abort_reason``), ``clipped`` (feedforward samples
         at the atanh domain guard), ``saturated`` (samples at u_max).
 
@@ -76,12 +84,14 @@ class TrialRecord:
     signals: np.ndarray
     meta: dict = field(default_factory=dict)
 
-    ROWS = ('r', 'y', 'e', 'f', 'u')
+    ROWS = ('r', 'y', 'e', 'f', 'u', 'u_applied')
 
     def __getattr__(self, name):
         """Rows by name: ``record.e`` is ``record.signals[2]``."""
         if name in TrialRecord.ROWS:
-            return self.signals[TrialRecord.ROWS.index(name)]
+            i = TrialRecord.ROWS.index(name)
+            signals = self.__dict__['signals']
+            return signals[i if i < signals.shape[0] else 4]
         raise AttributeError(name)
 
     @property
@@ -115,13 +125,10 @@ def run_trial(plant, controller, r, f, meta=None, delay=None):
 
     """
     controller.begin_trial(r, f, meta)
-    if delay is None or not delay.delay_samples:
-        while controller.active:
-            plant.advance(controller.step(plant.measurement))
-    else:
-        push = delay.push
-        while controller.active:
-            plant.advance(push(controller.step(plant.measurement)))
+    delay = CommandDelay(0) if delay is None else delay
+    push, step = delay.push, controller.step
+    while controller.active:  # the plant reports what it applied, as its node does
+        plant.advance(push(step(plant.measurement, delay.applied)))
     return controller.take_record()
 
 

@@ -11,7 +11,8 @@ always starts from the state the previous one left).
 (``task.*``) with the current feedforward (``feedforward.*``); the reply (YAML)
 gives the trial id, and the whole trial is published on ``trial/record`` when it
 ends (std_msgs/Float64MultiArray, rows r, y, e, f, u [m, m, m, A, A];
-``layout.dim[0].label`` is a JSON object with the trial metadata). Parameter
+``layout.dim[0].label`` is a JSON object with the trial metadata; a sixth row
+u_applied [A]: the current the plant reported applying in place of u). Parameter
 changes are validated when set and take effect at the next trial boundary,
 never in the middle of a trial. ``reference``, ``tracking_error`` and
 ``feedforward`` (std_msgs/Float64) carry the trial samples live while
@@ -109,8 +110,6 @@ class ControllerNode(Node):
         self.last_stamp = -1
         self.last_answered = -1
         self.pending = None  # newest unanswered encoder sample (lockstep, idle)
-        self._check_applied = {}  # stamp_ns -> u of the recorded commands not yet applied
-        self._check_after = (self.values['servo.delay_samples'] + 1) * self.period_ns
         self._trial_first_stamp = None  # stamp of the running trial's first sample [ns]
         self.out_of_order = 0
         self.clipped_total = 0
@@ -194,17 +193,11 @@ class ControllerNode(Node):
         Answer one encoder sample.
 
         The plant reports in ``effort[0]`` the command it applied over the last
-        interval; a recorded sample whose command the plant did not apply (it came
-        too late, realtime) is counted late (``meta['late']``).
+        interval (in place of the command of d + 1 samples before): recorded in
+        the ``u_applied`` row, and a sample whose command the plant did not apply
+        (it came too late, realtime) is counted late (``meta['late']``).
         """
         t_ns = stamp_to_ns(msg.header.stamp)
-        checks = self._check_applied
-        if checks:  # y_k reports the command applied over [t_k-1, t_k]: u of k - 1 - d
-            u_sent = checks.pop(t_ns - self._check_after, None)
-            if u_sent is not None and len(msg.effort) and msg.effort[0] != u_sent:
-                self.servo.count_late()
-            if len(checks) > 2 * self.values['servo.delay_samples'] + 4:
-                checks.clear()  # answers to samples the plant never reported on
         first = self._trial_first_stamp
         if self.servo.active and first is not None and t_ns < first:
             self._plant_restarted(t_ns)  # the trial ran on the old plant's last sample
@@ -225,6 +218,8 @@ class ControllerNode(Node):
         self._last_sample_time = time.monotonic()
         if servo.active and previous >= 0 and t_ns - previous > self.period_ns:
             servo.count_lost((t_ns - previous) // self.period_ns - 1)
+            if not servo.active:  # the trial's last samples were lost
+                self._finish_trial()
         if self.mode == 'lockstep' and not servo.active:
             self.pending = msg  # time stands still until the next trial
             self.last_stamp = t_ns - 1
@@ -235,10 +230,9 @@ class ControllerNode(Node):
             self._trial_first_stamp = t_ns
         recording = servo.recording
         k = servo.sample_in_trial
-        u = servo.step(y)
+        # The plant reports the current applied over [t_k-1, t_k] (command k - 1 - d).
+        u = servo.step(y, msg.effort[0] if len(msg.effort) else None)
         self._publish_command(t_ns, u)
-        if recording:
-            self._check_applied[t_ns] = u  # did the plant apply it? (d + 1 samples on)
         self.stats.tick(time.monotonic())
         if in_trial:
             if self.values['monitoring.publish'] and recording:

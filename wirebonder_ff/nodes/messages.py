@@ -66,7 +66,7 @@ def record_message(record):
     Returns
     -------
     std_msgs.msg.Float64MultiArray
-        Rows r, y, e, f, u; metadata as JSON in ``layout.dim[0].label``.
+        Rows r, y, e, f, u, u_applied; metadata as JSON in ``layout.dim[0].label``.
 
     """
     signals = record.signals
@@ -96,17 +96,20 @@ def record_from_message(msg):
 
     """
     dims = msg.layout.dim
-    if len(dims) != 2 or dims[0].size != 5:
-        raise ValueError('a trial record has 2 dimensions, the first of size 5')
+    if len(dims) != 2 or dims[0].size not in (5, 6):
+        raise ValueError('a trial record has 2 dimensions, the first of size 6 (or 5: a '
+                         'record without u_applied)')
+    rows = int(dims[0].size)
     try:
         meta = json.loads(dims[0].label)
     except json.JSONDecodeError as err:
         raise ValueError(f'trial metadata is not JSON: {err}') from None
     n = int(dims[1].size)
     data = np.asarray(msg.data, dtype=float)
-    if (n < 1 and not meta.get('aborted')) or data.size != 5 * n or meta.get('samples', n) < n:
-        raise ValueError(f'trial record has {data.size} values for 5 x {n} samples')
-    signals = data.reshape(5, n)
+    if (n < 1 and not meta.get('aborted')) or data.size != rows * n or \
+            meta.get('samples', n) < n:
+        raise ValueError(f'trial record has {data.size} values for {rows} x {n} samples')
+    signals = data.reshape(rows, n)
     if not np.all(np.isfinite(signals)):
         raise ValueError('trial record has non-finite values')
     return TrialRecord(signals=signals, meta=meta)
