@@ -81,6 +81,7 @@ from .learned_params import FILE_NAME, write_fit_params
 from .offline_driver import OfflineDriver
 from .recording import record_driver, TrialBagWriter
 from .report import target_rows, targets_table, write_report, write_results
+from .wallclock import mode_config, MODES, servo_counts
 
 __all__ = ['noise_floor_rms', 'run_experiment', 'main']
 
@@ -396,6 +397,7 @@ def run_experiment(config, driver, progress=print, config_path=None):
     noilc = driver.noilc(trials)
     floor = noise_floor_rms(config, len(noilc['reference']))
     results['noilc'] = _noilc_summary(noilc['rms_error'], floor)
+    results['noilc']['servo'] = servo_counts(noilc.get('records', []))  # late/lost per trial
     progress(f'      noise floor {floor:.3e} m, last trial {noilc["rms_error"][-1]:.3e} m')
     progress('[2/6] control-relevant fit (Wiener and linear)')
     fits = driver.fit()
@@ -429,6 +431,9 @@ def _parser():
     parser.add_argument('--attach', action='store_true',
                         help='drive a node set that is already running (same ROS_DOMAIN_ID) '
                         'instead of starting one')
+    parser.add_argument('--mode', choices=MODES, default=None,
+                        help='set the mode of plant_simulator and controller (realtime: the '
+                        'node set on the wall clock; not with --offline)')
     parser.add_argument('--quiet', action='store_true',
                         help='no progress lines (the results table is still printed)')
     return parser
@@ -503,6 +508,15 @@ def main(argv=None):
         output.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         return _fail(f'cannot create the output directory: {err}', 2)
+    if args.mode is not None:
+        if args.offline and args.mode == 'realtime':
+            return _fail('--mode realtime runs the node set on the wall clock; the offline '
+                         'core has no wall clock (drop --offline)', 2)
+        try:
+            path, config = mode_config(args.config, output, args.mode)
+        except (OSError, ValueError) as err:
+            return _fail(f'bad configuration for {args.mode}: {err}', 2)
+        args.config = str(path)
     progress = _silent if args.quiet else (lambda msg: print(msg, flush=True))
     try:
         results = _run(args, config, output, progress)
