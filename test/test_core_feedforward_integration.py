@@ -10,7 +10,7 @@ state-file round trip and an old file without them still loads.
 import numpy as np
 import pytest
 from wirebonder_ff.core.config import check_value, gains_from, node_defaults, task_from
-from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec
+from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec, preview
 from wirebonder_ff.core.feedforward_models import model_feedforward
 from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.model_specs import controller_parameters, model_spec
@@ -33,6 +33,7 @@ def test_default_feedforward_is_the_papers_bit_for_bit():
     values = _values(**{'feedforward.mode': 'wiener', 'feedforward.theta': [0.2, 0.06],
                         'feedforward.phi': 9.0})
     _, r, f, clipped = trial_inputs(values, TS)
+    r = preview(r, values['servo.delay_samples'])  # F(theta) acts on r previewed by d
     expect, n_clip = wiener_feedforward([0.2, 0.06], 9.0, feedforward_basis(r, TS))
     assert np.array_equal(f, expect) and clipped == n_clip
 
@@ -50,6 +51,7 @@ def test_controller_f_of_a_model_is_model_feedforward(nonlinearity, extra):
                         'feedforward.theta': theta, 'feedforward.nonlinearity': nonlinearity,
                         'feedforward.coulomb_velocity': 2e-3, **extra})
     _, r, f, _ = trial_inputs(values, TS)
+    r = preview(r, values['servo.delay_samples'])  # F(theta) acts on r previewed by d
     params = {'phi': extra['feedforward.phi']} if 'feedforward.phi' in extra else \
         {'knots': extra['feedforward.knots'], 'log_slopes': extra['feedforward.log_slopes']}
     expect, _ = model_feedforward(r, TS, bases, theta, nonlinearity, params, 2e-3)

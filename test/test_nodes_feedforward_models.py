@@ -14,6 +14,7 @@ from node_client import config_dict, node_set, write_config
 import numpy as np
 import pytest
 from ros_harness import ros_context
+from wirebonder_ff.core.feedforward import preview
 from wirebonder_ff.core.feedforward_models import model_feedforward
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -24,7 +25,7 @@ PLANT = {'friction.coulomb': 2.0, 'saturation.shape': 'algebraic'}
 CANDIDATES = ['paper', 'linear', 'coulomb_algebraic']
 FF = ['feedforward.mode', 'feedforward.bases', 'feedforward.theta', 'feedforward.nonlinearity',
       'feedforward.phi', 'feedforward.knots', 'feedforward.log_slopes',
-      'feedforward.coulomb_velocity']
+      'feedforward.coulomb_velocity', 'servo.delay_samples']
 
 
 def _model_f(record, values, sample_time=5e-4):
@@ -34,7 +35,8 @@ def _model_f(record, values, sample_time=5e-4):
         {'knots': values['feedforward.knots'], 'log_slopes': values['feedforward.log_slopes']}
     if values['feedforward.mode'] == 'linear':
         name, params = 'identity', {}
-    f, _ = model_feedforward(record.r, sample_time, values['feedforward.bases'],
+    r = preview(record.r, values['servo.delay_samples'])  # F(theta) acts on r previewed
+    f, _ = model_feedforward(r, sample_time, values['feedforward.bases'],
                              values['feedforward.theta'], name, params,
                              values['feedforward.coulomb_velocity'])
     return f

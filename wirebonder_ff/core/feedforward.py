@@ -21,7 +21,7 @@ from .wiener import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedfor
                      validate_bases, wiener_feedforward)
 
 __all__ = ['FEEDFORWARD_MODES', 'FEEDFORWARD_NONLINEARITIES', 'FeedforwardSpec',
-           'check_feedforward_fields', 'compute_feedforward']
+           'check_feedforward_fields', 'preview', 'compute_feedforward']
 
 FEEDFORWARD_MODES = ('none', 'linear', 'wiener', 'ilc')
 #: Values of ``feedforward.nonlinearity`` (the h of mode ``wiener``).
@@ -136,7 +136,40 @@ class FeedforwardSpec:
         return make_nonlinearity(self.nonlinearity, {'phi': self.phi})
 
 
-def compute_feedforward(spec, r, sample_time):
+def preview(r, delay_samples):
+    """
+    Advance a reference by the loop delay: ``r[k + d]``, the last value held.
+
+    The servo applies the command of sample k over ``[t_k+d, t_k+d+1]``
+    (``servo.delay_samples`` = d), so a model feedforward ``F(theta) r`` is
+    computed from the reference d samples ahead; without it the best theta
+    of a delayed loop is biased (about 1 % in theta2 at d = 1, 2 kHz).
+
+    Parameters
+    ----------
+    r : numpy.ndarray
+        Reference [m], shape ``(N,)``.
+    delay_samples : int
+        d >= 0.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``r`` itself for d = 0, else a new array.
+
+    """
+    d = int(delay_samples)
+    r = np.asarray(r, dtype=float)
+    if d <= 0 or r.size == 0:
+        return r
+    out = np.empty_like(r)
+    m = max(r.size - d, 0)
+    out[:m] = r[d:d + m]
+    out[m:] = r[-1]
+    return out
+
+
+def compute_feedforward(spec, r, sample_time, delay_samples=0):
     """
     Compute the feedforward signal of a trial.
 
@@ -148,6 +181,10 @@ def compute_feedforward(spec, r, sample_time):
         Reference [m], shape ``(N,)``.
     sample_time : float
         Ts [s].
+    delay_samples : int
+        The loop delay d: ``linear`` and ``wiener`` act on :func:`preview`
+        ``(r, d)``; a learned ``ilc`` signal is taken as it is (NOILC learns
+        it through a model that includes the delay).
 
     Returns
     -------
@@ -167,7 +204,8 @@ def compute_feedforward(spec, r, sample_time):
         if not np.all(np.isfinite(f)):
             raise ValueError('feedforward.signal must be finite')
         return f.copy(), 0
-    basis = feedforward_basis(r, sample_time, spec.bases, spec.coulomb_velocity)
+    basis = feedforward_basis(preview(r, delay_samples), sample_time, spec.bases,
+                              spec.coulomb_velocity)
     if spec.mode == 'linear':
         return feedforward_operator(spec.theta, basis), 0
     if spec.nonlinearity == 'atanh':  # the paper's: as it always was

@@ -7,6 +7,8 @@ and ILC-BF against a *trial backend*: any object with
 
 - ``sample_time`` [s] and ``gains`` (PidGains of the controller),
 - ``settle_samples`` (the task's final rest, where NOILC keeps f at zero),
+- ``delay_samples`` (the loop delay d, ``servo.delay_samples``: SP_hat includes
+  z^-d; a backend without it has d = 0),
 - ``run(spec)`` returning a :class:`~wirebonder_ff.core.trials.TrialRecord`
   of one trial of the backend's current task with feedforward ``spec``.
 
@@ -22,13 +24,15 @@ import math
 import numpy as np
 
 from .config import nominal_model_from
-from .feedforward import FeedforwardSpec
+from .correction import bad_fraction, corrected_error
+from .feedforward import FeedforwardSpec, preview
 from .feedforward_models import choose_model, DEFAULT_CANDIDATES
 from .ilc_bf import IlcBfResult, run_ilc_bf
 from .model_specs import model_spec, restore_models
 from .noilc import NoilcSolver
 from .sensitivity import ProcessSensitivity
 from .state_context import learning_context
+from .trials import TrialRecord
 from .wiener import DEFAULT_BASES, fit_linear, fit_wiener, WienerFit
 
 __all__ = ['LearningError', 'FeedforwardLearner']
@@ -80,7 +84,7 @@ class FeedforwardLearner:
     ilc_bf_w_relative : float
         ILC-BF robustness weight.
     max_bad_fraction : float
-        Trials with more rejected, lost or late samples than this are not learned from.
+        Trials with more rejected or lost samples than this are not learned from.
     divergence_factor : float
         Rms growth over the best trial that counts as divergence.
     max_rollbacks : int
@@ -105,6 +109,7 @@ class FeedforwardLearner:
         self.grid_points = grid_points
         self.ilc_bf_w_relative = ilc_bf_w_relative
         self._models = {}
+        self.delay_samples = 0  # the loop delay of the last run_ilc backend
         self.reset()
 
     @staticmethod
@@ -233,18 +238,24 @@ class FeedforwardLearner:
                                             nonlinearity=dict(res.get('nonlinearity', {})))
         self.models = restore_models(header.get('models'))
 
-    def process_sensitivity(self, sample_time, gains):
-        """Return the (cached) SP_hat of the nominal model with a controller."""
-        key = ('sp', self.nominal_model, sample_time, gains)
+    def process_sensitivity(self, sample_time, gains, delay_samples=0):
+        """
+        Return the (cached) SP_hat of the nominal model with a controller.
+
+        ``delay_samples`` is the loop delay d of the servo loop
+        (``servo.delay_samples``, a known parameter of the controller, read by
+        the backend): SP_hat includes z^-d.
+        """
+        key = ('sp', self.nominal_model, sample_time, gains, int(delay_samples))
         if key not in self._models:
             nominal = replace(self.nominal_model, servo_rate_hz=1.0 / sample_time)
             self._models = {k: v for k, v in self._models.items() if k[0] != 'sp'}
-            self._models[key] = ProcessSensitivity.from_models(nominal, gains)
+            self._models[key] = ProcessSensitivity.from_models(nominal, gains, delay_samples)
         return self._models[key]
 
-    def model(self, sample_time, gains, end_samples=0):
+    def model(self, sample_time, gains, end_samples=0, delay_samples=0):
         """Return the (cached) SP_hat and NOILC solver for a controller."""
-        sp = self.process_sensitivity(sample_time, gains)
+        sp = self.process_sensitivity(sample_time, gains, delay_samples)
         key = ('noilc', id(sp), self.wf_relative, self.we, end_samples)
         if key not in self._models:
             self._models = {k: v for k, v in self._models.items() if k[0] != 'noilc'}
@@ -257,8 +268,10 @@ class FeedforwardLearner:
         """
         NOILC trials on the backend's current task, with a divergence guard.
 
-        A trial whose fraction of rejected, lost or late samples exceeds
-        ``max_bad_fraction`` is not learned from (its f is run again). When the
+        A trial whose fraction of rejected or lost samples exceeds
+        ``max_bad_fraction`` is not learned from (its f is run again); late
+        commands are corrected for (:func:`~.correction.corrected_error`), lost
+        samples bridged. When the
         rms error grows beyond ``divergence_factor`` times the best so far, f is
         rolled back to the best one and wf_relative raised tenfold for the rest
         of the call; after ``max_rollbacks`` rollbacks the call stops with a
@@ -281,7 +294,9 @@ class FeedforwardLearner:
             Rms error of every trial [m].
 
         """
-        sp, solver = self.model(backend.sample_time, backend.gains, backend.settle_samples)
+        self.delay_samples = _loop_delay(backend)
+        sp, solver = self.model(backend.sample_time, backend.gains, backend.settle_samples,
+                                self.delay_samples)
         self._learning_under(backend.sample_time, backend.gains)
         run = _NoilcRun(sp=sp, solver=solver, f=self.next_feedforward if keep else None,
                         prior=list(self.noilc_rms) if keep else [], keep=keep,
@@ -320,7 +335,8 @@ class FeedforwardLearner:
             self._roll_back(run, j, f'rms {rec.rms_error:.3g} m > {self.divergence_factor:g} x '
                                     f'best {run.best_rms:.3g} m')
             return
-        run.f = run.solver.update(rec.e, rec.f).f
+        # Late commands: learn from the error the trial would have had with them on time.
+        run.f = run.solver.update(corrected_error(rec, run.sp), rec.f).f
         self.next_feedforward = run.f
         run.report(j, rec)  # after the update: a saved state includes it
 
@@ -330,13 +346,12 @@ class FeedforwardLearner:
 
     def _skip_bad_trial(self, run, j, rec):
         """Tell whether trial ``j`` has too many bad samples to learn from (3 in a row stop)."""
-        bad = (rec.meta.get('rejected', 0) + rec.meta.get('lost', 0)
-               + rec.meta.get('late', 0)) / rec.r.size
+        bad = bad_fraction(rec)  # late commands are corrected for, not refused
         if bad <= self.max_bad_fraction:
             run.skipped = 0
             return False
         run.skipped += 1
-        self.events.append(f'trial {j + 1}: {100 * bad:.2g} % rejected, lost or late '
+        self.events.append(f'trial {j + 1}: {100 * bad:.2g} % rejected or lost '
                            'samples; not learned from')
         run.report(j, rec)
         if run.skipped >= 3:
@@ -376,9 +391,12 @@ class FeedforwardLearner:
         if not np.all(np.isfinite(rec.signals)):
             raise LearningError('the trial record has non-finite values')
 
-    def fit(self, backend_sample_time, gains):
+    def fit(self, backend_sample_time, gains, delay_samples=None):
         """
         Control-relevant fit on the last NOILC result (and the linear fit).
+
+        ``delay_samples``: the loop delay d of the backend (its ``delay_samples``);
+        None: that of the backend of the last :meth:`run_ilc` (0 before any).
 
         Returns
         -------
@@ -388,14 +406,16 @@ class FeedforwardLearner:
         """
         if self.feedforward is None:
             raise LearningError('no NOILC result to fit: call run_ilc first')
-        sp = self.process_sensitivity(backend_sample_time, gains)
+        if delay_samples is None:
+            delay_samples = self.delay_samples
+        sp = self.process_sensitivity(backend_sample_time, gains, delay_samples)
         self._learning_under(backend_sample_time, gains)
-        self.linear = fit_linear(sp, self.feedforward, self.reference)
-        self.wiener = fit_wiener(sp, self.feedforward, self.reference,
-                                 grid_points=self.grid_points)
+        r = preview(self.reference, delay_samples)  # the servo's F(theta) acts on it
+        self.linear = fit_linear(sp, self.feedforward, r)
+        self.wiener = fit_wiener(sp, self.feedforward, r, grid_points=self.grid_points)
         self.models, self.models_skipped = None, ''
         try:
-            self.models = choose_model(sp, self.feedforward, self.reference, self.candidates)
+            self.models = choose_model(sp, self.feedforward, r, self.candidates)
         except ValueError as err:  # e.g. a one-move task: nothing to cross-validate on
             if 'cross-validation' not in str(err):
                 raise
@@ -474,7 +494,7 @@ class FeedforwardLearner:
         fit = self.wiener if mode == 'wiener' else self.linear
         if fit is None:
             raise LearningError(f'no {mode} fit yet: call fit_wiener first')
-        sp = self.process_sensitivity(backend.sample_time, backend.gains)
+        sp = self.process_sensitivity(backend.sample_time, backend.gains, _loop_delay(backend))
         phi = fit.phi if mode == 'wiener' else math.inf
         ff_mode = 'wiener' if math.isfinite(phi) else 'linear'
         reference = {}
@@ -485,11 +505,17 @@ class FeedforwardLearner:
             rec = backend.run(spec)
             self._check_record(rec)
             reference.setdefault('r', rec.r.copy())
-            return rec
+            e = corrected_error(rec, sp)  # late commands corrected for, as in NOILC
+            if np.shares_memory(e, rec.signals):
+                return rec
+            signals = rec.signals.copy()
+            signals[2] = e
+            return TrialRecord(signals=signals, meta=rec.meta)
 
         # The reference comes with the first record: learn from it.
         first = runner(fit.theta)
-        result = run_ilc_bf(_Replay(first, runner), sp, first.r, fit.theta, trials, phi=phi,
+        result = run_ilc_bf(_Replay(first, runner), sp, preview(first.r, _loop_delay(backend)),
+                            fit.theta, trials, phi=phi,
                             w_relative=self.ilc_bf_w_relative, progress=progress)
         self.ilc_bf[mode] = result
         return result
@@ -512,6 +538,11 @@ class FeedforwardLearner:
                             coulomb_velocity=fit.spec.coulomb_velocity)
         self.ilc_bf[f'model:{fit.spec.name}'] = result
         return result
+
+
+def _loop_delay(backend):
+    """Return the loop delay d of a backend [samples] (0 for one without the attribute)."""
+    return int(getattr(backend, 'delay_samples', 0))
 
 
 class _Replay:

@@ -11,7 +11,8 @@ always starts from the state the previous one left).
 (``task.*``) with the current feedforward (``feedforward.*``); the reply (YAML)
 gives the trial id, and the whole trial is published on ``trial/record`` when it
 ends (std_msgs/Float64MultiArray, rows r, y, e, f, u [m, m, m, A, A];
-``layout.dim[0].label`` is a JSON object with the trial metadata). Parameter
+``layout.dim[0].label`` is a JSON object with the trial metadata; a sixth row
+u_applied [A]: the current the plant reported applying in place of u). Parameter
 changes are validated when set and take effect at the next trial boundary,
 never in the middle of a trial. ``reference``, ``tracking_error`` and
 ``feedforward`` (std_msgs/Float64) carry the trial samples live while
@@ -136,7 +137,7 @@ def trial_inputs(values, sample_time, signal_task=_ANY_TASK):
             raise ValueError(f'feedforward.signal was set for task {signal_task} but the task '
                              f'is {task_id}: a learned signal runs only on its own task '
                              '(set feedforward.signal again)')
-    f, clipped = compute_feedforward(spec, r, sample_time)
+    f, clipped = compute_feedforward(spec, r, sample_time, values['servo.delay_samples'])
     return task_id, r, f, clipped
 
 
@@ -170,7 +171,7 @@ class ControllerNode(Node):
         self.last_stamp = -1
         self.last_answered = -1
         self.pending = None  # newest unanswered encoder sample (lockstep, idle)
-        self._check_applied = None  # (stamp_ns, u) of the last recorded sample
+        self._trial_first_stamp = None  # stamp of the running trial's first sample [ns]
         self.out_of_order = 0
         self.dropped_rejected = 0  # rejected samples that were not the plant's next one
         self.sources = SourceGuard({'encoder': 1, 'current_command': 1}, 'encoder')
@@ -276,6 +277,7 @@ class ControllerNode(Node):
             meta['excitation'] = True
         self.servo.begin_trial(r, f, meta)
         self._trial_start = time.monotonic()
+        self._trial_first_stamp = None
         if self.pending is not None:  # lockstep: answer the sample the plant waits on
             msg, self.pending = self.pending, None
             self._on_encoder(msg)
@@ -289,8 +291,9 @@ class ControllerNode(Node):
         Answer one encoder sample.
 
         The plant reports in ``effort[0]`` the command it applied over the last
-        interval; a recorded sample whose command the plant did not apply (it came
-        too late, realtime) is counted late (``meta['late']``).
+        interval (in place of the command of d + 1 samples before): recorded in
+        the ``u_applied`` row, and a sample whose command the plant did not apply
+        (it came too late, realtime) is counted late (``meta['late']``).
         """
         t_ns = stamp_to_ns(msg.header.stamp)
         y = msg.position[0] if len(msg.position) else math.nan
@@ -299,13 +302,11 @@ class ControllerNode(Node):
             # it moves neither the plant's time (last_stamp, pending) nor a trial.
             self.dropped_rejected += 1
             return
-        if discontinuous(self.last_stamp, t_ns) and self._stamp_jump(t_ns):
+        first = self._trial_first_stamp
+        if self.servo.active and first is not None and t_ns < first:
+            self._plant_restarted(t_ns)  # the trial ran on the old plant's last sample
+        elif discontinuous(self.last_stamp, t_ns) and self._stamp_jump(t_ns):
             return
-        check = self._check_applied
-        if check is not None and t_ns == check[0] + self.period_ns:
-            self._check_applied = None
-            if len(msg.effort) and msg.effort[0] != check[1]:
-                self.servo.count_late()
         if t_ns < self.last_stamp - 1 and not self.servo.active:
             # Time went back while idle: the plant was restarted. Follow it.
             self.get_logger().warning(
@@ -323,21 +324,24 @@ class ControllerNode(Node):
         self._last_sample_time = time.monotonic()
         if servo.active and previous >= 0 and t_ns - previous > self.period_ns:
             servo.count_lost((t_ns - previous) // self.period_ns - 1)
+            if not servo.active:  # the trial's last samples were lost
+                self._finish_trial()
         if self.mode == 'lockstep' and not servo.active:
             self.pending = msg  # time stands still until the next trial
             self.last_stamp = t_ns - 1
             return
         in_trial = servo.active
+        if in_trial and self._trial_first_stamp is None:
+            self._trial_first_stamp = t_ns
         recording = servo.recording
         k = servo.sample_in_trial
         if self.source_fault or (self.mode == 'realtime' and
                                  not self.sources.settled(self._last_sample_time)):
             u = servo.coast()  # the reading may not be the plant's: hold safe
         else:
-            u = servo.step(y)
+            # The plant reports the current applied over [t_k-1, t_k] (command k - 1 - d).
+            u = servo.step(y, msg.effort[0] if len(msg.effort) else None)
         self._publish_command(t_ns, u)
-        if recording:
-            self._check_applied = (t_ns, u)  # did the plant apply it? (next sample)
         self.stats.tick(time.monotonic())
         if in_trial:
             if self.values['monitoring.publish'] and recording:
@@ -392,6 +396,21 @@ class ControllerNode(Node):
         self.source_fault = reason
         if reason and self.servo.active:
             self._abort_for(f'servo topic fault: {reason}')
+
+    def _plant_restarted(self, t_ns):
+        """
+        End the running trial at once: a stamp older than its first sample came.
+
+        The plant was restarted (its time starts from 0 again) just before the
+        trial started, so the trial answered the old plant's last sample. Older
+        stamps newer than the trial's first are out of order and ignored instead.
+        """
+        self.servo.stall(f'plant restarted: encoder time went back to {t_ns * 1e-9:.6f} s, '
+                         'before the first sample of the trial at '
+                         f'{self._trial_first_stamp * 1e-9:.6f} s')
+        self.get_logger().error(f'trial {self.trial_id} aborted: the plant was restarted')
+        self._trial_first_stamp = None
+        self._finish_trial()
 
     def _poll(self):
         """Take and answer waiting encoder samples (realtime); True if any."""

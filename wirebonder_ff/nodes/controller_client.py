@@ -86,6 +86,7 @@ class ControllerBackend:
         self.sample_time = None
         self.gains = None
         self.settle_samples = 0
+        self.delay_samples = 0
         self.task_id = None
         self.u_max = None
 
@@ -150,13 +151,15 @@ class ControllerBackend:
             raise ControllerUnavailable(f'the controller lacks one of {names}: {err}') from None
 
     def refresh(self):
-        """Read the controller's servo rate, gains, actuator limit and task settle time."""
+        """Read the controller's servo rate, gains, actuator limit, loop delay, settle time."""
         values = self.get_parameters(['servo_rate_hz', 'feedback.kp', 'feedback.ki',
-                                      'feedback.kd', 'feedback.tau', 'task.settle', 'u_max'])
+                                      'feedback.kd', 'feedback.tau', 'task.settle', 'u_max',
+                                      'servo.delay_samples'])
         self.u_max = values['u_max']
         self.sample_time = 1.0 / values['servo_rate_hz']
         self.gains = gains_from(values)
         self.settle_samples = int(round(values['task.settle'] / self.sample_time))
+        self.delay_samples = int(values['servo.delay_samples'])  # the learner's SP_hat z^-d
 
     def current_task_id(self):
         """Return the id of the controller's current task (its ``task.*`` parameters)."""

@@ -223,7 +223,8 @@ class IlcLearnerNode(Node):
         if self.learner.feedforward is None:
             raise LearningError('the loaded NOILC data does not hold here (see state_check): '
                                 'call run_ilc first')
-        fit = self.learner.fit(self.backend.sample_time, self.backend.gains)
+        fit = self.learner.fit(self.backend.sample_time, self.backend.gains,
+                               self.backend.delay_samples)
         self._save_state()
         self._write_learned_params('wiener', fit.theta, fit.phi)
         self.backend.set_parameters(controller_parameters(self.learner.chosen_feedforward()))
