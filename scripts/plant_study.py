@@ -3,14 +3,16 @@
 Measure the method on the deviating test plants of wirebonder_ff.plant_variants.
 
 For each variant it runs the core of ``reproduce --offline`` in this process:
-NOILC on the training task (``--trials``, default the config's ``ilc.trials``),
+the identification of the nominal model (excitation trials, FRF, fit; off with
+``--no-identify``), NOILC on the training task (``--trials``, default the config's ``ilc.trials``),
 the noise floor (rms of S v of the simulated machine's linear part), and the
 control-relevant Wiener fit, and prints one row: first-trial max|e| against
 error_limit, whether a trial aborted, the NOILC best rms / floor within 10
-trials, the peak NOILC current / i_max, and the phi and theta2 errors of the fit.
+trials, the peak NOILC current / i_max, the phi and theta2 errors of the fit, the
+identified m/Kf and flexible-mode errors and the robustness margin of NOILC.
 
     python scripts/plant_study.py [--only NAME ...] [--trials N] [--error-limit M]
-                                  [--config FILE] [--json OUT]
+                                  [--config FILE] [--json OUT] [--no-identify]
 """
 
 import argparse
@@ -21,6 +23,7 @@ import sys
 import time
 
 import numpy as np
+from wirebonder_ff.core.identification import IdentificationError
 from wirebonder_ff.core.learning import LearningError
 from wirebonder_ff.offline_driver import OfflineDriver
 from wirebonder_ff.plant_variants import config_for, variant, variant_names, VARIANTS
@@ -32,8 +35,25 @@ def _relative(value, truth):
     return None if value is None or not math.isfinite(value) else value / truth - 1.0
 
 
-def study(v, base, trials, error_limit):
-    """Run NOILC and the fit on one variant; return a row dict."""
+def _identify(driver, config, row):
+    """Identify the nominal model; record the errors against the simulated truth."""
+    row['m_kf_error'] = row['flex_error'] = row['ident'] = None
+    try:
+        res = driver.learner.identify(driver.backend)
+    except (IdentificationError, LearningError) as err:
+        row['failure'] = f'identify: {err}'
+        return
+    p = config.plant
+    row['ident'] = res.as_dict()
+    row['m_kf_error'] = _relative(res.mass_over_kf, p.mass / p.motor_constant)
+    if p.flex_frequency_hz > 0.0:
+        found = [f for f, _ in res.flex_modes]
+        row['flex_error'] = (_relative(min(found, key=lambda f: abs(f - p.flex_frequency_hz)),
+                                       p.flex_frequency_hz) if found else math.inf)
+
+
+def study(v, base, trials, error_limit, identify=True):
+    """Run the identification, NOILC and the fit on one variant; return a row dict."""
     controller = {} if error_limit is None else {'error_limit': error_limit}
     config = config_for(v, base, controller)
     trials = trials or config['ilc_learner']['ilc.trials']
@@ -43,6 +63,9 @@ def study(v, base, trials, error_limit):
            'substeps': config.plant.substeps}
     t0 = time.perf_counter()
     failure = None
+    row['failure'] = None
+    if identify:
+        _identify(driver, config, row)
     run = driver.backend.run
 
     def recorded(spec):  # every trial, also one that aborts (run_ilc then raises)
@@ -55,10 +78,12 @@ def study(v, base, trials, error_limit):
         driver.learner.run_ilc(driver.backend, trials)
     except LearningError as err:
         failure = str(err)
+    row['robustness'] = driver.learner.robustness_report()
     first = records[0] if records else None
     row['first_max_e'] = None if first is None else float(np.max(np.abs(first.e)))
     row['aborted'] = [j + 1 for j, rec in enumerate(records) if rec.meta.get('aborted')]
-    row['failure'] = failure
+    row['failure'] = '; '.join(x for x in (row['failure'], failure) if x) or None
+    failure = row['failure'] if failure else None
     row['rms'] = [rec.rms_error for rec in records]
     rms = [rec.rms_error for rec in records if not rec.meta.get('aborted')]
     floor = noise_floor_rms(config, len(driver.backend.reference))
@@ -86,10 +111,22 @@ def _fmt(value, spec):
     return 'n/a' if value is None else format(value, spec)
 
 
+def _pct(value):
+    return 'n/a' if value is None else f'{100 * value:+.2f} %'
+
+
+def _robust(report):
+    if report is None:
+        return 'n/a', 'n/a'
+    cutoff = report['cutoff_hz']
+    return ('none' if cutoff is None else f'{cutoff:.0f} Hz'), f'{report["margin"]:.2f}'
+
+
 def print_table(rows):
     """Print the rows as an aligned text table."""
     header = ('variant', 'M', 'trial-1 max|e| / limit', 'aborted', 'best/floor (10)',
-              'peak u/i_max', 'phi err', 'theta2 err', 's')
+              'peak u/i_max', 'phi err', 'theta2 err', 'm/Kf err', 'mode err', 'Q cutoff',
+              'margin', 's')
     lines = [header]
     for r in rows:
         first = 'n/a' if r['first_max_e'] is None else \
@@ -99,7 +136,9 @@ def print_table(rows):
                       _fmt(r['best_over_floor'], '.3g'), _fmt(r['peak_over_i_max'], '.3f'),
                       'n/a' if r['phi_error'] is None else f'{100 * r["phi_error"]:+.2f} %',
                       'n/a' if r['theta2_error'] is None else
-                      f'{100 * r["theta2_error"]:+.2f} %', f'{r["seconds"]:.0f}'))
+                      f'{100 * r["theta2_error"]:+.2f} %', _pct(r.get('m_kf_error')),
+                      _pct(r.get('flex_error')), *_robust(r.get('robustness')),
+                      f'{r["seconds"]:.0f}'))
     widths = [max(len(line[i]) for line in lines) for i in range(len(header))]
     for k, line in enumerate(lines):
         print(' | '.join(c.ljust(w) for c, w in zip(line, widths)).rstrip())
@@ -122,6 +161,8 @@ def main(argv=None):
     parser.add_argument('--config', type=Path, default=None,
                         help='base configuration YAML (default: the parameter defaults)')
     parser.add_argument('--json', type=Path, default=None, help='also write the rows here')
+    parser.add_argument('--no-identify', dest='identify', action='store_false',
+                        help='keep the configured nominal model (no excitation trials)')
     args = parser.parse_args(argv)
     base = None
     if args.config is not None:
@@ -133,7 +174,7 @@ def main(argv=None):
     rows = []
     for v in chosen:
         print(f'{v.name}: {v.description}', file=sys.stderr, flush=True)
-        rows.append(study(v, base, args.trials, args.error_limit))
+        rows.append(study(v, base, args.trials, args.error_limit, args.identify))
     print_table(rows)
     if args.json is not None:
         args.json.write_text(json.dumps(rows, indent=1) + '\n', encoding='utf-8')

@@ -13,6 +13,7 @@ import math
 from fixtures import small_config
 import numpy as np
 import pytest
+from wirebonder_ff.core.config import nominal_model_from
 from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.trials import TrialRecord
 from wirebonder_ff.offline_driver import OfflineDriver
@@ -23,7 +24,7 @@ SHORT_TASK = {'task.distances': [0.01], 'task.accelerations': [50.0], 'task.dwel
 LEARNER = {'model.mass': 0.95, 'model.motor_constant': 14.0, 'model.damping': 2.0,
            'ilc.wf_relative': 1e-5, 'ilc.we': 2.0, 'fit.grid_points': 12,
            'ilc_bf.w_relative': 1e-7, 'ilc.max_bad_fraction': 0.2,
-           'ilc.divergence_factor': 5.0}
+           'ilc.divergence_factor': 5.0, 'ilc.initial': 'zero'}
 
 
 class ScriptedBackend:
@@ -50,10 +51,10 @@ def test_the_offline_driver_takes_every_learner_parameter_from_the_config():
     config = small_config(controller=SHORT_TASK, learner=LEARNER)
     learner = OfflineDriver(config).learner
     assert learner.max_bad_fraction == 0.2
-    assert learner.divergence_factor == 5.0
+    assert learner.divergence_factor == 5.0 and learner.initial == 'zero'
     assert (learner.wf_relative, learner.we, learner.grid_points,
             learner.ilc_bf_w_relative) == (1e-5, 2.0, 12, 1e-7)
-    assert learner.nominal_model == config.nominal_model
+    assert learner.nominal_model == nominal_model_from(config['ilc_learner'], 2000.0)
 
 
 @pytest.mark.parametrize('factor, rolled_back', [(5.0, False), (2.5, True)])
@@ -88,7 +89,7 @@ def test_from_parameters_builds_what_the_constructor_builds():
     values = config['ilc_learner']
     built = FeedforwardLearner.from_parameters(values, divergence_factor=math.inf)
     assert built.divergence_factor == math.inf and built.max_bad_fraction == 0.2
-    assert built.nominal_model.mass == 0.95 and built.nominal_model.i_max == math.inf
+    assert built.nominal_model.mass == 0.95 and built.nominal_model.modes == []
     # Keyword-only: a positional call (the cause of the bug) is refused.
     with pytest.raises(TypeError):
         FeedforwardLearner(config.nominal_model, 1e-6)

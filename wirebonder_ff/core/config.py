@@ -16,6 +16,7 @@ import yaml
 
 from .feedback import DiscreteFeedback, PidGains
 from .feedforward import FEEDFORWARD_MODES, FeedforwardSpec
+from .nominal import NominalModel
 from .plant import PlantParameters
 from .reference import TaskSpec
 from .saturation import SATURATION_SHAPES
@@ -23,7 +24,7 @@ from .servo import HomingSpec, ServoController
 
 __all__ = ['ParameterSpec', 'PARAMETERS', 'check_value', 'node_defaults', 'Config',
            'load_config', 'config_from_dict', 'gains_from', 'homing_from', 'servo_from',
-           'nominal_model_from', 'task_from']
+           'nominal_model_from', 'rigid_model_from', 'task_from']
 
 
 @dataclass(frozen=True)
@@ -161,6 +162,38 @@ PARAMETERS = {
            'learned from [-]', 0.0, 1.0),
         _p('ilc.divergence_factor', 2.0, 'rms growth over the best trial that triggers a '
            'rollback [-]', 1.0, 1e6),
+        # Issue 10: the nominal model's flexible modes, the initial feedforward, the
+        # robustness filter and the identification (excitation) of the nominal model.
+        _p('model.flex_frequency_hz', [], 'nominal flexible modes: natural frequencies [Hz] '
+           '(empty = rigid body; set by identify)', 1e-3, 1e5, max_length=8),
+        _p('model.flex_damping', [], 'nominal flexible modes: relative damping [-], one per '
+           'frequency', 1e-6, 10.0, max_length=8),
+        _p('ilc.initial', 'nominal', 'first NOILC trial of a fresh learner: nominal (the '
+           "model's rigid-body feedforward (d/Kf) v + (m/Kf) a) or zero (feedback only)",
+           choices=('nominal', 'zero')),
+        _p('ilc.robust_filter', True, 'with an identified FRF, filter f after every NOILC '
+           'update with the robustness filter Q designed from it'),
+        _p('ilc.robust_margin', 0.1, 'required robust convergence margin 1 - max |Q| rho_wc '
+           '[-]', 0.01, 0.9),
+        _p('ilc.robust_k_std', 3.0, 'width of the FRF uncertainty disk [standard '
+           'deviations]', 0.0, 100.0),
+        _p('identify.band_hz', [5.0, 950.0], 'lowest and highest excited frequency [Hz]',
+           0.1, 1e5, max_length=2),
+        _p('identify.period_samples', 1000, 'samples per multisine period (line spacing 1 / '
+           '(period Ts))', 64, 1_000_000),
+        _p('identify.periods', 3, 'analysed periods per excitation trial (one more runs '
+           'first as the transient)', 3, 100),
+        _p('identify.peak_fraction', 0.1, 'multisine peak relative to min(identify.i_max, '
+           'u_max) [-]', 1e-3, 0.5),
+        _p('identify.knee_hz', 400.0, 'line amplitude proportional to frequency below this, '
+           'flat above [Hz]; 0 = flat', 0.0, 1e5),
+        _p('identify.velocity', 0.015, 'speed of the constant-velocity moves the excitation '
+           'rides on (out, then back) [m/s]', 1e-5, 10.0),
+        _p('identify.i_max', 10.0, 'rough saturation current the excitation amplitude is '
+           'scaled to [A]', 1e-3, 1e6),
+        _p('identify.max_modes', 2, 'most flexible modes fitted', 0, 5),
+        _p('identify.max_fit_error', 0.1, 'refuse a fit with a larger relative rms misfit '
+           '[-]', 1e-4, 10.0),
         _p('ilc_bf.trials', 6, 'ILC-BF trials per run_ilc_bf call', 1, 1000),
         _p('ilc_bf.mode', 'wiener', 'wiener (phi fixed at the fit) or linear',
            choices=('wiener', 'linear')),
@@ -257,8 +290,8 @@ def check_value(node, name, value):
         return value
     if not isinstance(value, (list, tuple)):
         fail(f'expected a list of doubles in [{spec.low:g}, {spec.high:g}]')
-    if len(value) == 0 or len(value) > spec.max_length:
-        fail(f'length must be 1 .. {spec.max_length}')
+    if (len(value) == 0 and default) or len(value) > spec.max_length:
+        fail(f'length must be {0 if not default else 1} .. {spec.max_length}')
     return [number(v) for v in value]
 
 
@@ -307,9 +340,14 @@ class Config:
 
     @property
     def nominal_model(self):
-        """Return the learner's nominal linear model (rigid body, no saturation)."""
-        return nominal_model_from(self.values['ilc_learner'],
-                                  self.values['controller']['servo_rate_hz'])
+        """
+        Return the rigid body of the learner's nominal model (no saturation, no modes).
+
+        The learner's whole model, flexible modes included, is
+        :func:`nominal_model_from` of the ``ilc_learner`` values.
+        """
+        return rigid_model_from(self.values['ilc_learner'],
+                                self.values['controller']['servo_rate_hz'])
 
     @property
     def gains(self):
@@ -365,9 +403,9 @@ def servo_from(values, sample_time):
                            homing=homing_from(values, sample_time))
 
 
-def nominal_model_from(values, servo_rate_hz=None):
+def rigid_model_from(values, servo_rate_hz=None):
     """
-    Return the learner's nominal linear model from an ilc_learner parameter dict.
+    Return the rigid-body part of the learner's nominal model as PlantParameters.
 
     Parameters
     ----------
@@ -381,7 +419,7 @@ def nominal_model_from(values, servo_rate_hz=None):
     Returns
     -------
     wirebonder_ff.core.plant.PlantParameters
-        Rigid body, no saturation, no noise.
+        Rigid body, no saturation, no noise (the flexible modes are left out).
 
     """
     rate = {} if servo_rate_hz is None else {'servo_rate_hz': servo_rate_hz}
@@ -389,6 +427,39 @@ def nominal_model_from(values, servo_rate_hz=None):
                            motor_constant=values['model.motor_constant'],
                            damping=values['model.damping'], i_max=math.inf, noise_std=0.0,
                            encoder_resolution=0.0, **rate)
+
+
+def nominal_model_from(values, servo_rate_hz=None):
+    """
+    Return the learner's nominal linear model from an ilc_learner parameter dict.
+
+    Parameters
+    ----------
+    values : dict
+        Learner parameters (``model.mass`` [kg], ``model.motor_constant`` [N/A],
+        ``model.damping`` [N s/m], ``model.flex_frequency_hz`` [Hz],
+        ``model.flex_damping`` [-]; the last two may be missing: rigid body).
+    servo_rate_hz : float, optional
+        Sample rate of the model [Hz]; default 2000 Hz (the learner replaces it
+        by the controller's rate where it matters).
+
+    Returns
+    -------
+    wirebonder_ff.core.nominal.NominalModel
+        Rigid body times the flexible-mode factors.
+
+    Raises
+    ------
+    ValueError
+        If the mode lists differ in length or a frequency is not below Nyquist.
+
+    """
+    rate = {} if servo_rate_hz is None else {'servo_rate_hz': servo_rate_hz}
+    return NominalModel(mass=values['model.mass'],
+                        motor_constant=values['model.motor_constant'],
+                        damping=values['model.damping'],
+                        flex_frequency_hz=tuple(values.get('model.flex_frequency_hz', ())),
+                        flex_damping=tuple(values.get('model.flex_damping', ())), **rate)
 
 
 def task_from(values, prefix='task.'):
@@ -449,6 +520,7 @@ def config_from_dict(data, source='<dict>'):
                          f'({mode_c}) differ')
     try:
         cfg.plant, cfg.gains, cfg.task, cfg.feedforward, cfg.nominal_model
+        nominal_model_from(values['ilc_learner'], rate_c)
         task_from(values['reproduce'], 'flexibility.')
         task_from(values['reproduce'], 'extrapolation.')
     except ValueError as err:

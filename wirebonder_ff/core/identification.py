@@ -627,6 +627,22 @@ class IdentificationResult:
                             flex_damping=tuple(z for _, z in self.flex_modes),
                             servo_rate_hz=1.0 / self.sample_time)
 
+    def as_parameters(self):
+        """
+        Return the identified model as ``ilc_learner`` parameter values.
+
+        Returns
+        -------
+        dict
+            ``model.mass`` [kg], ``model.damping`` [N s/m] (with the configured
+            Kf), ``model.flex_frequency_hz`` [Hz] and ``model.flex_damping`` [-]
+            (lists, possibly empty).
+
+        """
+        return {'model.mass': float(self.mass), 'model.damping': float(self.damping),
+                'model.flex_frequency_hz': [float(f) for f, _ in self.flex_modes],
+                'model.flex_damping': [float(z) for _, z in self.flex_modes]}
+
     def as_dict(self):
         """Return the results.json entry ``identification``."""
         return {'mass_over_kf': float(self.mass_over_kf),

@@ -8,7 +8,9 @@ and ILC-BF against a *trial backend*: any object with
 - ``sample_time`` [s] and ``gains`` (PidGains of the controller),
 - ``settle_samples`` (the task's final rest, where NOILC keeps f at zero),
 - ``run(spec)`` returning a :class:`~wirebonder_ff.core.trials.TrialRecord`
-  of one trial of the backend's current task with feedforward ``spec``.
+  of one trial of the backend's current task with feedforward ``spec``;
+- for :meth:`FeedforwardLearner.identify`, ``run_excitation(reference,
+  feedforward)`` returning the record of one trial with that r and f.
 
 The offline core uses :class:`~wirebonder_ff.core.simulated_backend.SimulationBackend`;
 the ``ilc_learner`` node uses a backend that runs trials through the controller's
@@ -23,8 +25,12 @@ import numpy as np
 
 from .config import nominal_model_from
 from .feedforward import FeedforwardSpec
+from .identify_run import (identification_from_state, identification_state,
+                           identify_settings as _identify_settings)
 from .ilc_bf import IlcBfResult, run_ilc_bf
+from .learning_machine import LearningError, MachineSteps
 from .noilc import NoilcSolver
+from .nominal import NominalModel
 from .sensitivity import ProcessSensitivity
 from .wiener import fit_linear, fit_wiener, WienerFit
 
@@ -34,11 +40,9 @@ __all__ = ['LearningError', 'FeedforwardLearner']
 _PARAMETERS = {'wf_relative': 'ilc.wf_relative', 'we': 'ilc.we',
                'grid_points': 'fit.grid_points', 'ilc_bf_w_relative': 'ilc_bf.w_relative',
                'max_bad_fraction': 'ilc.max_bad_fraction',
-               'divergence_factor': 'ilc.divergence_factor'}
-
-
-class LearningError(RuntimeError):
-    """A learning step cannot run in the current state (the message says why)."""
+               'divergence_factor': 'ilc.divergence_factor', 'initial': 'ilc.initial',
+               'robust_filter': 'ilc.robust_filter', 'robust_margin': 'ilc.robust_margin',
+               'robust_k_std': 'ilc.robust_k_std'}
 
 
 @dataclass
@@ -56,20 +60,23 @@ class _NoilcRun:
     best_f: object = None
     rollbacks: int = 0
     skipped: int = 0
+    robustness: object = None  # RobustnessFilter applied after every update, or None
+    gains: object = None  # the controller's PidGains
 
     def report(self, j, rec):
         if self.progress is not None:
             self.progress(j, rec)
 
 
-class FeedforwardLearner:
+class FeedforwardLearner(MachineSteps):
     """
     NOILC, the control-relevant Wiener fit and ILC-BF, with their state.
 
     Parameters
     ----------
-    nominal_model : wirebonder_ff.core.plant.PlantParameters
-        The learner's nominal linear model of the plant.
+    nominal_model : wirebonder_ff.core.nominal.NominalModel
+        The learner's nominal linear model of the plant (PlantParameters are
+        taken as their linear part, :meth:`NominalModel.from_plant_parameters`).
     wf_relative, we : float
         NOILC weights (see :class:`~wirebonder_ff.core.noilc.NoilcSolver`).
     grid_points : int
@@ -82,13 +89,35 @@ class FeedforwardLearner:
         Rms growth over the best trial that counts as divergence.
     max_rollbacks : int
         Rollbacks allowed in one run_ilc call.
+    initial : str
+        ``nominal``: a fresh NOILC run starts from the model's rigid-body
+        feedforward ``F(theta_nom) r``, ``theta_nom = (d/Kf, m/Kf)``; ``zero``:
+        from feedback only.
+    robust_filter : bool
+        With an identified FRF (:meth:`identify`), filter f with the robustness
+        filter Q after every NOILC update.
+    robust_margin, robust_k_std : float
+        Required margin and uncertainty width of Q (:mod:`.robustness`).
+    identify_settings : dict, optional
+        ``identify.*`` parameters (default: the table's defaults).
 
     """
 
     def __init__(self, nominal_model, *, wf_relative=1e-6, we=1.0, grid_points=24,
                  ilc_bf_w_relative=1e-8, max_bad_fraction=0.01, divergence_factor=2.0,
-                 max_rollbacks=3):
+                 max_rollbacks=3, initial='nominal', robust_filter=True, robust_margin=0.1,
+                 robust_k_std=3.0, identify_settings=None):
+        if not isinstance(nominal_model, NominalModel):
+            nominal_model = NominalModel.from_plant_parameters(nominal_model)
+        if initial not in ('nominal', 'zero'):
+            raise ValueError(f'initial = {initial!r} must be nominal or zero')
         self.nominal_model = nominal_model
+        self.initial = initial
+        self.robust_filter = bool(robust_filter)
+        self.robust_margin = float(robust_margin)
+        self.robust_k_std = float(robust_k_std)
+        self.identify_settings = identify_settings or _identify_settings({})
+        self.robustness = None      # RobustnessFilter of the last run_ilc (diagnostics)
         self.max_bad_fraction = max_bad_fraction
         self.divergence_factor = divergence_factor
         self.max_rollbacks = max_rollbacks
@@ -121,8 +150,9 @@ class FeedforwardLearner:
             ``ilc_bf_w_relative``, ``max_bad_fraction``, ``divergence_factor``.
 
         """
-        out = {'nominal_model': nominal_model_from(values, servo_rate_hz)}
-        out.update({arg: values[name] for arg, name in _PARAMETERS.items()})
+        out = {'nominal_model': nominal_model_from(values, servo_rate_hz),
+               'identify_settings': _identify_settings(values)}
+        out.update({arg: values[name] for arg, name in _PARAMETERS.items() if name in values})
         return out
 
     @classmethod
@@ -155,6 +185,8 @@ class FeedforwardLearner:
         self.wiener = None
         self.linear = None
         self.ilc_bf = {}
+        self.identification = None  # IdentificationResult of the last identify()
+        self.measured_frf = None    # FrfEstimate of a refused identification
 
     def state(self):
         """
@@ -168,13 +200,17 @@ class FeedforwardLearner:
         """
         arrays = {'reference': self.reference, 'feedforward': self.feedforward,
                   'next_feedforward': self.next_feedforward}
+        ident = None
+        if self.identification is not None:
+            arrays['identification_frf'], ident = identification_state(self.identification)
         header = {'task_id': self.task_id, 'noilc_rms': list(self.noilc_rms),
                   'wiener': self.wiener.as_dict() if self.wiener else None,
                   'linear': self.linear.as_dict() if self.linear else None,
                   'ilc_bf': {m: {'theta': [float(v) for v in r.theta], 'thetas': r.thetas,
                                  'rms_error': r.rms_error,
                                  'phi': r.phi if math.isfinite(r.phi) else None}
-                             for m, r in self.ilc_bf.items()}}
+                             for m, r in self.ilc_bf.items()},
+                  'identification': ident}
         return arrays, header
 
     def restore(self, arrays, header):
@@ -208,6 +244,9 @@ class FeedforwardLearner:
                                             thetas=res.get('thetas', []),
                                             rms_error=res.get('rms_error', []),
                                             phi=math.inf if phi is None else float(phi))
+        if header.get('identification') and arrays.get('identification_frf') is not None:
+            self.identification = identification_from_state(arrays['identification_frf'],
+                                                            header['identification'])
 
     def process_sensitivity(self, sample_time, gains):
         """Return the (cached) SP_hat of the nominal model with a controller."""
@@ -215,7 +254,7 @@ class FeedforwardLearner:
         if key not in self._models:
             nominal = replace(self.nominal_model, servo_rate_hz=1.0 / sample_time)
             self._models = {k: v for k, v in self._models.items() if k[0] != 'sp'}
-            self._models[key] = ProcessSensitivity.from_models(nominal, gains)
+            self._models[key] = ProcessSensitivity.from_nominal(nominal, gains)
         return self._models[key]
 
     def model(self, sample_time, gains, end_samples=0):
@@ -251,6 +290,12 @@ class FeedforwardLearner:
         keep : bool
             Continue from the learned signal if it belongs to the same task.
 
+        A fresh run (not ``keep``) starts from the nominal model's rigid-body
+        feedforward (``initial`` = ``nominal``) or from feedback only. With an
+        identified FRF and ``robust_filter``, every update is followed by the
+        robustness filter Q (:meth:`robustness_report` has its margin; the end
+        window stays zero).
+
         Returns
         -------
         list of float
@@ -260,8 +305,9 @@ class FeedforwardLearner:
         sp, solver = self.model(backend.sample_time, backend.gains, backend.settle_samples)
         run = _NoilcRun(sp=sp, solver=solver, f=self.next_feedforward if keep else None,
                         prior=list(self.noilc_rms) if keep else [], keep=keep,
-                        progress=progress)
+                        progress=progress, gains=backend.gains)
         self.events = []
+        self._design_robustness(run, backend.gains)
         for j in range(int(trials)):
             self._noilc_trial(backend, run, j)
         self._keep_best(run)
@@ -269,7 +315,7 @@ class FeedforwardLearner:
 
     def _noilc_trial(self, backend, run, j):
         """Run NOILC trial ``j`` and learn from it (or roll back, or skip it)."""
-        spec = FeedforwardSpec('none') if run.f is None else \
+        spec = self.initial_spec() if run.f is None else \
             FeedforwardSpec('ilc', signal=tuple(run.f))
         rec = backend.run(spec)
         if rec.meta.get('aborted') and run.best_f is not None and \
@@ -295,7 +341,7 @@ class FeedforwardLearner:
             self._roll_back(run, j, f'rms {rec.rms_error:.3g} m > {self.divergence_factor:g} x '
                                     f'best {run.best_rms:.3g} m')
             return
-        run.f = run.solver.update(rec.e, rec.f).f
+        run.f = self._filtered(run, run.solver.update(rec.e, rec.f).f)
         self.next_feedforward = run.f
         run.report(j, rec)  # after the update: a saved state includes it
 
@@ -334,6 +380,7 @@ class FeedforwardLearner:
                            f'wf_relative raised to {wf:.3g}')
         run.solver = NoilcSolver(run.sp, wf, self.we, end_samples=run.solver.end_samples,
                                  ramp_samples=run.solver.ramp_samples)
+        self._design_robustness(run, run.gains)
 
     def _keep_best(self, run):
         """With the guard on, keep the best trial's f as the result if the last was worse."""

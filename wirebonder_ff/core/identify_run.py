@@ -1,0 +1,262 @@
+"""
+The learner's identification step and the robustness filter built on its FRF.
+
+:func:`run_identification` plans the excitation from the ``identify.*``
+parameters of the ``ilc_learner`` table, runs it on a trial backend with
+``backend.run_excitation(reference, feedforward)`` (what the learner sees of a
+trial: its record), estimates the plant FRF and fits the nominal model
+(:mod:`.identification`). :func:`robustness_filter_for` designs the NOILC
+robustness filter Q from that FRF (:mod:`.robustness`).
+:func:`identification_state` / :func:`identification_from_state` put the FRF and
+the fit into the learner's persisted state and back.
+
+The excitation
+--------------
+Two trials with the same periodic multisine feedforward: one on a
+constant-velocity move *out* (``+identify.velocity``), one *back*
+(``-identify.velocity``), so the stage ends where it started and the travel is
+``velocity x (periods + 1) x period_samples x Ts`` each way. The periods of both
+are averaged (Coulomb friction is a constant force of opposite sign in the two,
+absorbed by the loop's integrator; it reaches the FRF only at DC). Defaults
+(chosen for an x axis of a few cm): 1000 samples per period at 2 kHz (0.5 s, odd
+lines every 2 Hz, a left-out line every 8 Hz or so), 3 analysed periods plus one
+transient period per trial (6 periods in all: the variance has 5 degrees of
+freedom per line), a peak of 0.1 min(i_max, u_max) (gain bias of the tanh about
+0.35 %), amplitudes rising with frequency up to ``knee_hz = 400`` Hz (the lowest
+lines drive the velocity of the response and carry little information on m/Kf,
+which the plant's 1/w^2 gain makes easy to see anyway), 15 mm/s: the predicted
+peak velocity of the excitation's own response on the nominal model is about
+11.5 mm/s, so the move never reverses and the smoothed friction sign stays at
++-1. Travel: 15 mm/s x 2.2 s = 33 mm out and back (the previous single-trial
+design needed 0.16 m).
+"""
+
+from dataclasses import replace
+import math
+import time
+
+import numpy as np
+
+from .config import node_defaults
+from .identification import (design_excitation, estimate_frf, fit_nominal_model,
+                             FrfEstimate, IdentificationError, IdentificationResult,
+                             predict_excitation_velocity)
+from .robustness import design_robustness_filter
+from .sensitivity import ProcessSensitivity
+
+__all__ = ['IDENTIFY_PARAMETERS', 'identify_settings', 'plan_excitations',
+           'run_identification', 'robustness_filter_for', 'identification_state',
+           'identification_from_state']
+
+#: The ``ilc_learner`` parameters of the identification step.
+IDENTIFY_PARAMETERS = ('identify.band_hz', 'identify.period_samples', 'identify.periods',
+                       'identify.peak_fraction', 'identify.knee_hz', 'identify.velocity',
+                       'identify.i_max', 'identify.max_modes', 'identify.max_fit_error')
+
+#: Largest predicted excitation velocity relative to the move's velocity.
+MAX_VELOCITY_RATIO = 0.9
+
+
+def identify_settings(values):
+    """
+    Return the identification settings from an ``ilc_learner`` parameter dict.
+
+    Missing ``identify.*`` entries take the table's defaults.
+
+    Raises
+    ------
+    ValueError
+        If ``identify.band_hz`` does not hold exactly two increasing values.
+
+    """
+    defaults = node_defaults('ilc_learner')
+    out = {name: values.get(name, defaults[name]) for name in IDENTIFY_PARAMETERS}
+    band = [float(v) for v in out['identify.band_hz']]
+    if len(band) != 2 or not band[0] < band[1]:
+        raise ValueError(f'identify.band_hz = {band} must be [low, high] with low < high')
+    out['identify.band_hz'] = tuple(band)
+    return out
+
+
+def plan_excitations(settings, sample_time, start=0.0, u_max=None):
+    """
+    Plan the two excitation trials (out and back).
+
+    Parameters
+    ----------
+    settings : dict
+        From :func:`identify_settings`.
+    sample_time : float
+        Ts [s].
+    start : float
+        Position of the stage at the first sample [m].
+    u_max : float, optional
+        Actuator limit [A]; default ``identify.i_max``.
+
+    Returns
+    -------
+    list of wirebonder_ff.core.identification.Excitation
+        The move out (``+velocity``) and back, same multisine.
+
+    """
+    s = settings
+    common = {'band_hz': s['identify.band_hz'], 'period_samples': s['identify.period_samples'],
+              'periods': s['identify.periods'], 'peak_fraction': s['identify.peak_fraction'],
+              'knee_hz': s['identify.knee_hz'],
+              'ramp_samples': min(400, int(s['identify.period_samples']))}
+    i_max = s['identify.i_max']
+    u_max = i_max if u_max is None else u_max
+    out = design_excitation(sample_time, i_max, u_max, velocity=s['identify.velocity'],
+                            start=start, **common)
+    back = design_excitation(sample_time, i_max, u_max, velocity=-s['identify.velocity'],
+                             start=float(out.r[-1]), **common)
+    return [out, back]
+
+
+def run_identification(backend, settings, model, gains=None, progress=None):
+    """
+    Run the excitation trials on a backend, estimate the FRF, fit the model.
+
+    Parameters
+    ----------
+    backend : object
+        Trial backend with ``sample_time``, ``gains`` and
+        ``run_excitation(reference, feedforward)`` returning a TrialRecord;
+        ``reference`` (the task's r, optional) gives the start position,
+        ``u_max`` (optional) the actuator limit.
+    settings : dict
+        From :func:`identify_settings`.
+    model : wirebonder_ff.core.nominal.NominalModel
+        The current nominal model: its ``motor_constant`` is kept, and it
+        predicts the excitation's velocity (the plan is refused when the move
+        could reverse).
+    gains : wirebonder_ff.core.feedback.PidGains, optional
+        Default ``backend.gains``.
+    progress : callable, optional
+        ``progress(index, record)`` after every excitation trial.
+
+    Returns
+    -------
+    wirebonder_ff.core.identification.IdentificationResult
+        The fit; ``seconds`` is the wall time of the estimate and fit.
+
+    When the predicted peak velocity of the excitation's response exceeds 0.9 x
+    ``identify.velocity`` (a lighter or stronger axis than the default), the
+    multisine's amplitude is lowered in proportion (the travel stays).
+
+    Raises
+    ------
+    IdentificationError
+        When the plan would need less than a tenth of its amplitude, or the data
+        do not support a fit; a refused fit carries the measured FRF as
+        ``err.frf`` (an FrfEstimate; the robustness filter can still use it).
+
+    """
+    ts = backend.sample_time
+    gains = backend.gains if gains is None else gains
+    reference = getattr(backend, 'reference', None)
+    start = float(reference[0]) if reference is not None and len(reference) else 0.0
+    plans = plan_excitations(settings, ts, start, getattr(backend, 'u_max', None))
+    sp = ProcessSensitivity.from_nominal(replace(model, servo_rate_hz=1.0 / ts), gains)
+    v_peak = predict_excitation_velocity(plans[0], sp)
+    v = abs(settings['identify.velocity'])
+    if v_peak > MAX_VELOCITY_RATIO * v:
+        # Keep the travel, lower the amplitude: the response must not reverse the move.
+        fraction = settings['identify.peak_fraction'] * MAX_VELOCITY_RATIO * v / v_peak
+        if fraction < 0.1 * settings['identify.peak_fraction']:
+            raise IdentificationError(
+                f'the excitation would move the stage at up to {v_peak * 1e3:.3g} mm/s on '
+                'the nominal model, ten times more than identify.velocity allows (the move '
+                'would reverse and friction distort the FRF): raise identify.velocity')
+        settings = {**settings, 'identify.peak_fraction': fraction}
+        plans = plan_excitations(settings, ts, start, getattr(backend, 'u_max', None))
+    records = []
+    for j, plan in enumerate(plans):
+        rec = backend.run_excitation(plan.r, plan.f)
+        records.append(rec)
+        if progress is not None:
+            progress(j, rec)
+    t0 = time.perf_counter()
+    est = estimate_frf(plans[0].design, records)
+    try:
+        result = fit_nominal_model(est, model.motor_constant,
+                                   max_modes=int(settings['identify.max_modes']),
+                                   max_fit_error=settings['identify.max_fit_error'])
+    except IdentificationError as err:
+        err.frf = est   # the measurement stands; the model form does not fit it
+        raise
+    result.seconds = time.perf_counter() - t0
+    return result
+
+
+def robustness_filter_for(identification, model, gains, wf_relative, margin, k_std):
+    """
+    Design the NOILC robustness filter from an identified FRF.
+
+    Parameters
+    ----------
+    identification : IdentificationResult or FrfEstimate
+        Its measured FRF and standard deviation.
+    model : wirebonder_ff.core.nominal.NominalModel
+        The learner's model (SP_hat), at the servo rate.
+    gains : wirebonder_ff.core.feedback.PidGains
+        Controller gains.
+    wf_relative : float
+        The NOILC weight in use.
+    margin, k_std : float
+        ``ilc.robust_margin`` and ``ilc.robust_k_std``.
+
+    Returns
+    -------
+    wirebonder_ff.core.robustness.RobustnessFilter
+        See :func:`~wirebonder_ff.core.robustness.design_robustness_filter`.
+
+    """
+    return design_robustness_filter(identification, model, gains, wf_relative, k_std=k_std,
+                                    margin=margin)
+
+
+def identification_state(result):
+    """
+    Return the FRF and fit of an identification as ``(array, header)`` for persistence.
+
+    The array has the rows frequency [Hz], Re/Im of the measured FRF [m/A], its
+    standard deviation, Re/Im of the model's FRF; the header is
+    :meth:`IdentificationResult.as_dict` plus what rebuilds the result.
+    """
+    arr = np.vstack([result.frequencies, result.frf.real, result.frf.imag, result.frf_std,
+                     result.model_frf.real, result.model_frf.imag])
+    header = {**result.as_dict(), 'motor_constant': float(result.motor_constant),
+              'sample_time': float(result.sample_time),
+              'chi2': float(result.chi2) if math.isfinite(result.chi2) else None,
+              'parameter_std': dict(result.parameter_std)}
+    return arr, header
+
+
+def identification_from_state(arr, header):
+    """
+    Rebuild an IdentificationResult written by :func:`identification_state`.
+
+    Raises
+    ------
+    ValueError
+        If the array does not have the six rows.
+
+    """
+    arr = np.asarray(arr, dtype=float)
+    if arr.ndim != 2 or arr.shape[0] != 6:
+        raise ValueError(f'state: the identification FRF has shape {arr.shape}, expected '
+                         '(6, lines)')
+    chi2 = header.get('chi2')
+    return IdentificationResult(
+        mass_over_kf=float(header['mass_over_kf']),
+        damping_over_kf=float(header['damping_over_kf']),
+        flex_modes=[(float(m['frequency_hz']), float(m['damping']))
+                    for m in header.get('flex_modes', [])],
+        fit_error=float(header['fit_error']), frequencies=arr[0],
+        frf=arr[1] + 1j * arr[2], frf_std=arr[3], model_frf=arr[4] + 1j * arr[5],
+        motor_constant=float(header['motor_constant']),
+        sample_time=float(header['sample_time']),
+        chi2=math.nan if chi2 is None else float(chi2),
+        seconds=float(header.get('seconds', 0.0)),
+        parameter_std=dict(header.get('parameter_std') or {}))

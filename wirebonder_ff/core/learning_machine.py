@@ -1,0 +1,134 @@
+"""
+The learner's steps for a machine that is not its own model (issue 10).
+
+:class:`MachineSteps` is a base of
+:class:`~wirebonder_ff.core.learning.FeedforwardLearner`: the first NOILC trial
+from the nominal model's feedforward (:meth:`MachineSteps.initial_spec`), the
+identification of the nominal model from excitation trials
+(:meth:`MachineSteps.identify`, :mod:`.identify_run`) and the robustness filter
+Q of NOILC designed from the identified FRF (:mod:`.robustness`), applied after
+every NOILC update.
+"""
+
+from dataclasses import replace
+import math
+
+from .feedforward import FeedforwardSpec
+from .identification import IdentificationError
+from .identify_run import robustness_filter_for, run_identification
+
+__all__ = ['LearningError', 'MachineSteps']
+
+
+class LearningError(RuntimeError):
+    """A learning step cannot run in the current state (the message says why)."""
+
+
+class MachineSteps:
+    """
+    Initial feedforward, identification and robustness filter of the learner.
+
+    Uses the learner's ``nominal_model``, ``initial``, ``robust_filter``,
+    ``robust_margin``, ``robust_k_std``, ``identify_settings``,
+    ``identification``, ``robustness``, ``events`` and ``_models``.
+    """
+
+    def initial_spec(self):
+        """
+        Return the feedforward of a fresh NOILC run's first trial.
+
+        ``ilc.initial = nominal``: ``F(theta_nom) r`` with ``theta_nom = (d/Kf,
+        m/Kf)`` of the nominal model (the controller computes it from the task's
+        r: the ``linear`` mode, zero at rest); ``zero``: none.
+        """
+        if self.initial == 'zero':
+            return FeedforwardSpec('none')
+        m = self.nominal_model
+        return FeedforwardSpec('linear', theta=(m.damping_over_kf, m.mass_over_kf))
+
+    def _design_robustness(self, run, gains):
+        """Design Q for the solver's wf from the identified FRF (or none)."""
+        run.robustness = None
+        frf = self.identification if self.identification is not None else \
+            self.measured_frf
+        if frf is not None and self.robust_filter:
+            model = replace(self.nominal_model, servo_rate_hz=1.0 / run.sp.sample_time)
+            run.robustness = robustness_filter_for(
+                frf, model, gains, run.solver.wf_relative,
+                self.robust_margin, self.robust_k_std)
+            rf = run.robustness
+            self.events.append(
+                f'robustness filter: cutoff {rf.cutoff_hz or math.inf:.4g} Hz, margin '
+                f'{rf.margin:.3g} (without it {rf.margin_without_filter:.3g}); wf_relative '
+                f'{rf.required_wf_relative:.3g} would do without it')
+        self.robustness = run.robustness
+
+    def robustness_report(self):
+        """
+        Return the robustness filter of the last run_ilc as a dict, or None.
+
+        ``cutoff_hz`` (None: no filter needed), ``margin`` (``1 - max |Q| rho_wc``,
+        > 0: robust monotonic convergence within the FRF's uncertainty),
+        ``margin_without_filter``, ``wf_relative``, ``required_wf_relative``.
+        """
+        return None if self.robustness is None else self.robustness.as_dict()
+
+    def _filtered(self, run, f):
+        """Apply Q to an updated f; the end window keeps NOILC's own values (zero)."""
+        if run.robustness is None or run.robustness.sos is None:
+            return f
+        out = run.robustness.apply(f)
+        if run.solver.end_samples:
+            out[-run.solver.end_samples:] = f[-run.solver.end_samples:]
+        return out
+
+    def identify(self, backend, progress=None):
+        """
+        Identify the nominal model from excitation trials and take it.
+
+        Runs the out-and-back multisine excitation of the ``identify.*``
+        settings with ``backend.run_excitation`` (:mod:`.identify_run`),
+        estimates the plant FRF, fits m/Kf, d/Kf and the flexible modes
+        (keeping ``motor_constant``), makes the fit the nominal model (SP_hat is
+        rebuilt) and keeps the FRF for the robustness filter and the state.
+        When the fit is refused, the model is kept and the measured FRF
+        (``measured_frf``) still serves the robustness filter of NOILC.
+
+        Parameters
+        ----------
+        backend : object
+            Trial backend with ``run_excitation`` (see the module docstring).
+        progress : callable, optional
+            ``progress(index, record)`` after every excitation trial.
+
+        Returns
+        -------
+        wirebonder_ff.core.identification.IdentificationResult
+            The fit; ``as_dict()`` is results.json ``identification``,
+            ``as_parameters()`` the ``model.*`` parameter values.
+
+        Raises
+        ------
+        LearningError
+            When the backend cannot run excitation trials.
+        wirebonder_ff.core.identification.IdentificationError
+            When the data do not support a fit (the message says why).
+
+        """
+        if not hasattr(backend, 'run_excitation'):
+            raise LearningError('the trial backend cannot run excitation trials')
+        try:
+            result = run_identification(backend, self.identify_settings, self.nominal_model,
+                                        progress=progress)
+        except IdentificationError as err:
+            # The FRF was measured but the model form does not fit it: keep the
+            # nominal model, let the robustness filter use the measurement.
+            self.measured_frf = getattr(err, 'frf', None)
+            self._models = {}
+            raise
+        self.identification = result
+        self.measured_frf = None
+        self.nominal_model = replace(result.nominal_model(),
+                                     servo_rate_hz=self.nominal_model.servo_rate_hz)
+        self._models = {}
+        return result
