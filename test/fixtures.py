@@ -68,14 +68,15 @@ def shared_learner(nominal_model, wf_relative=1e-6, **kwargs):
         _LEARNERS[key] = FeedforwardLearner(nominal_model, wf_relative=wf_relative)
     learner = _LEARNERS[key]
     learner.reset()
-    defaults = {'divergence_factor': 2.0, 'max_rollbacks': 3}
+    defaults = {'divergence_factor': 2.0, 'max_rollbacks': 3, 'initial': 'nominal'}
     for name, value in {**defaults, **kwargs}.items():
         setattr(learner, name, value)
     return learner
 
 
 def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
-                  mass_error=None, error_limit=2e-3, trials=10, fit=True, guard=True):
+                  mass_error=None, error_limit=2e-3, trials=10, fit=True, guard=True,
+                  initial='nominal'):
     """
     NOILC (and the Wiener fit) on the two-move task for one variation of the plant.
 
@@ -96,6 +97,8 @@ def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
         Run the control-relevant fit on the result.
     guard : bool
         Keep the learner's divergence guard (rollback); False disables it.
+    initial : str
+        ``ilc.initial`` of the learner: ``nominal`` or ``zero`` (feedback only).
 
     Returns
     -------
@@ -116,8 +119,8 @@ def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
                       'model.damping': 2.5}
     cfg = small_config(dict(TWO_MOVES, error_limit=error_limit), plant, learner_params)
     backend = SimulationBackend(cfg)
-    learner = shared_learner(cfg.nominal_model, **({} if guard else
-                                                   {'divergence_factor': math.inf}))
+    learner = shared_learner(cfg.nominal_model, initial=initial,
+                             **({} if guard else {'divergence_factor': math.inf}))
     last = {}
     rms = learner.run_ilc(backend, trials, progress=lambda j, rec: last.update(rec=rec))
     floor = noise_floor(cfg)

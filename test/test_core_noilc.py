@@ -249,7 +249,7 @@ def test_noilc_reaches_the_noise_floor_within_10_trials(two_move_noilc):
     floor = noise_floor(cfg)
     assert 1.5e-8 < floor < 3e-8  # 20 nm encoder noise through S, plus quantisation
     assert rms[-1] <= 1.5 * floor
-    assert rms[0] > 1e4 * floor   # the feedback-only trial
+    assert rms[0] > 100 * floor   # the first trial: the nominal model's feedforward only
     assert events == []
 
 
@@ -262,7 +262,7 @@ def test_noilc_without_noise_keeps_decreasing():
     # Every trial improves by a large factor until the deterministic limit (the
     # wf bias and the 3 % model error) of a few nanometres is reached ...
     fast = rms > 1e-8
-    assert fast[:5].all()
+    assert fast[:4].all()   # from the nominal feedforward (ilc.initial): 4 fast trials
     ratios = rms[1:] / rms[:-1]
     assert np.all(ratios[fast[1:]] < 0.2)
     # ... where it stays: no trial-to-trial growth of the error.

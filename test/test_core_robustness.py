@@ -116,12 +116,16 @@ def test_negligible_saturation_makes_phi_unidentifiable(i_max):
 def test_feedback_only_first_trial_beyond_the_error_limit_is_refused():
     """Depth 0.7: the first NOILC trial (no feedforward) exceeds the 2 mm error limit."""
     with pytest.raises(LearningError, match='aborted'):
-        learning_case(i_max=7.0, trials=1, fit=False)
+        learning_case(i_max=7.0, trials=1, fit=False, initial='zero')
+    # From the nominal model's feedforward (the default) the same plant does not abort.
+    out = learning_case(i_max=7.0, trials=1, fit=False)
+    assert out['ratio'][0] < 2e-3 / out['floor']
 
 
 @pytest.mark.parametrize('mass_error', [-0.3])
 def test_large_model_error_slows_noilc(mass_error):
-    out = cached({'mass_error': mass_error, 'guard': False, 'trials': 15})
+    # From feedback only (from the nominal feedforward it reaches the floor in 10).
+    out = cached({'mass_error': mass_error, 'guard': False, 'trials': 15, 'initial': 'zero'})
     assert min(out['ratio'][:10]) > 1.5
     assert min(out['ratio']) <= 1.5         # 12 trials measured
     assert out['phi'] == pytest.approx(1.0, abs=0.03)

@@ -2,7 +2,7 @@
 Diverging NOILC: a badly wrong nominal model; the divergence guard rolls back and reports.
 
 Found offline first (the core: SimulationBackend + FeedforwardLearner, the short task,
-10 mm error limit unless said): with the learner's ``model.mass`` far from the truth,
+10 mm error limit unless said, from feedback only: ``ilc.initial: zero``): with the learner's ``model.mass`` far from the truth,
 plain NOILC (guard off) makes the error grow trial over trial. At high frequencies
 SP / SP_hat is about m_hat / m; the update converges only where |1 - m_hat / m| < 1,
 and a model far too light converges in the low band, then lets the error creep back:
@@ -44,7 +44,7 @@ def _data(mass_factor, trials=10, error_limit=None):
     controller = {} if error_limit is None else {'error_limit': error_limit}
     return config_dict(controller=controller,
                        learner={'model.mass': NOMINAL_MASS * mass_factor,
-                                'ilc.trials': trials})
+                                'ilc.trials': trials, 'ilc.initial': 'zero'})
 
 
 def _learner(config, guard=True):

@@ -10,6 +10,7 @@ its own (``wirebonder_ff.node_driver.NodeSetDriver`` drives the node set).
 """
 
 from .core.learning import FeedforwardLearner
+from .core.learning_machine import identification_reply
 from .core.simulated_backend import SimulationBackend
 
 __all__ = ['OfflineDriver']
@@ -72,6 +73,28 @@ class OfflineDriver:
         result = self.learner.run_ilc_bf(self.backend, trials, mode, progress=on_trial)
         return {'theta': [float(v) for v in result.theta], 'thetas': result.thetas,
                 'rms_error': [float(v) for v in result.rms_error]}
+
+    def identify(self):
+        """
+        Identify the nominal model from excitation trials; the learner takes it.
+
+        Returns
+        -------
+        dict
+            ``IdentificationResult.as_dict()`` and ``bode`` (the measured FRF,
+            its std and the model's FRF at the lines).
+
+        Raises
+        ------
+        wirebonder_ff.core.identification.IdentificationError
+            When the data do not support a fit (``err.frf``: the measured FRF).
+
+        """
+        def on_trial(j, rec):
+            self._progress(f'  excitation trial {j + 1}/2: {rec.signals.shape[1]} samples, '
+                           f'peak u {abs(rec.u).max():.3g} A')
+
+        return identification_reply(self.learner.identify(self.backend, progress=on_trial))
 
     def trial(self, spec):
         """Run one trial of the current task with feedforward ``spec``."""

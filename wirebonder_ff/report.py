@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .figures import FIGURES
+from .identify_report import identification_section
 
 __all__ = ['write_results', 'write_report', 'target_rows', 'targets_table']
 
@@ -168,6 +169,7 @@ def write_report(results, output_dir):
         '## Figures', '']
     for key, (name, caption) in FIGURES.items():
         parts += [f'![Fig. {key[3:]}]({name})', '', f'*{caption}*', '']
+    parts += identification_section(results, output_dir)
     path = output_dir / 'report.md'
     path.write_text('\n'.join(parts), encoding='utf-8')
     return path

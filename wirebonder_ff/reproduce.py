@@ -30,7 +30,8 @@ Driver protocol
 ``set_task(task)``
     Select the :class:`~wirebonder_ff.core.reference.TaskSpec` of the next trials.
 ``noilc(trials) -> dict``
-    Run ``trials`` NOILC trials on the current task from zero feedforward:
+    Run ``trials`` NOILC trials on the current task from the learner's initial
+    feedforward (``ilc.initial``):
     ``rms_error`` (list, m), ``records`` (TrialRecord of every trial, at least the
     first and the last), ``feedforward`` (f of the last trial, A), ``reference``
     (r, m).
@@ -41,6 +42,10 @@ Driver protocol
     ILC-BF on the current task, ``mode`` ``'linear'`` or ``'wiener'`` (phi fixed at
     the fit), from the fitted theta: ``theta`` (final), ``thetas`` (per trial),
     ``rms_error`` (per trial, m).
+``identify() -> dict`` (optional; used when ``reproduce.identify``)
+    Identify the learner's nominal model from excitation trials: the keys of
+    results.json ``identification`` and optionally ``bode`` (see
+    :mod:`wirebonder_ff.identify_report`).
 ``trial(spec) -> TrialRecord``
     One trial of the current task with a
     :class:`~wirebonder_ff.core.feedforward.FeedforwardSpec`.
@@ -70,25 +75,25 @@ import time
 import numpy as np
 
 from . import __version__
-from .core.config import Config, load_config
+from .core.config import load_config
 from .core.feedforward import FeedforwardSpec
 from .core.reference import TaskSpec
 from .core.sensitivity import ProcessSensitivity
-from .core.simulated_backend import SimulationBackend
 from .core.wiener import cost_landscape, feedforward_basis
 from .figures import make_figures
+from .identify_report import (bode_signals, identification_step, identified_model,
+                              write_bode)
 from .learned_params import FILE_NAME, write_fit_params
 from .offline_driver import OfflineDriver
 from .recording import record_driver, TrialBagWriter
 from .report import target_rows, targets_table, write_report, write_results
+from .truth import noise_floor_rms, plant_summary as _plant_summary
 
 __all__ = ['noise_floor_rms', 'run_experiment', 'main']
 
 #: NOILC target: rms error within FLOOR_TRIALS updates <= FLOOR_FACTOR x noise floor.
 FLOOR_FACTOR = 1.5
 FLOOR_TRIALS = 10
-#: Seed offset of the plant that measures the noise floor (independent noise).
-FLOOR_SEED_OFFSET = 1000
 #: Every trial of the run, as a rosbag2 (MCAP) in the output (wirebonder_ff.recording).
 TRIALS_BAG = 'trials_bag'
 #: Landscape ranges relative to the optimum: phi (log spaced) and theta2.
@@ -102,40 +107,6 @@ def _silent(*_args, **_kwargs):
 
 class DriverUnavailable(RuntimeError):
     """The requested driver cannot be created (the message says why)."""
-
-
-def noise_floor_rms(config, samples):
-    """
-    Measure the rms of the noise-induced error ``S v`` of the simulated machine.
-
-    A fresh closed loop with the same plant and controller but an independent noise
-    seed (``seed + 1000``) runs ``r = 0``, ``f = 0`` for ``samples`` samples; its
-    error is ``-S v`` plus the encoder quantisation. This is a property of the
-    simulated machine, computed by the core in every mode. The plant is its linear
-    part (:func:`wirebonder_ff.core.plant.linear_part`: flexible mode, current loop,
-    delay and saturation as they are, Coulomb friction and force ripple off), so
-    ``S`` is the sensitivity of the linearised truth.
-
-    Parameters
-    ----------
-    config : wirebonder_ff.core.config.Config
-        The configuration.
-    samples : int
-        Trial length N [samples] (that of the training task).
-
-    Returns
-    -------
-    float
-        Rms of the noise-induced error [m].
-
-    """
-    values = {node: dict(params) for node, params in config.values.items()}
-    values['plant_simulator']['seed'] = config.plant.seed + FLOOR_SEED_OFFSET
-    # The linear part of the truth (core.plant.linear_part): no friction, no ripple.
-    values['plant_simulator']['friction.coulomb'] = 0.0
-    values['plant_simulator']['force_ripple.amplitude'] = 0.0
-    backend = SimulationBackend(Config(values))
-    return backend.loop.run(np.zeros(int(samples)), FeedforwardSpec('none')).rms_error
 
 
 def _ratio(num, den):
@@ -156,36 +127,6 @@ def _spread(values):
     """Return ``(max - min) / mean`` of a list of values [-]."""
     values = np.asarray(values, dtype=float)
     return _ratio(float(np.ptp(values)), float(np.mean(values)))
-
-
-def _plant_summary(config):
-    """
-    Return the simulated truth, the nominal model and the true parameters.
-
-    ``plant`` lists every physical parameter of the simulated machine, those
-    outside the learner's model class under their ``plant_simulator`` parameter
-    names (``saturation.shape``, ``friction.coulomb``, ...), and the sub-steps per
-    sample of its integration (1: exact ZOH only).
-    """
-    p, m = config.plant, config.nominal_model
-    plant = {'mass': p.mass, 'kf': p.motor_constant, 'damping': p.damping, 'i_max': p.i_max,
-             'noise_std': p.noise_std, 'encoder_resolution': p.encoder_resolution,
-             'servo_rate_hz': p.servo_rate_hz, 'seed': p.seed,
-             'flex_frequency_hz': p.flex_frequency_hz, 'flex_damping': p.flex_damping,
-             # Physics outside the model class, keyed by the plant_simulator parameters.
-             'saturation.shape': p.saturation_shape,
-             'saturation.table_current': list(p.table_current),
-             'saturation.table_force': list(p.table_force),
-             'friction.coulomb': p.friction_coulomb,
-             'friction.smoothing_velocity': p.friction_smoothing_velocity,
-             'force_ripple.amplitude': p.ripple_amplitude,
-             'force_ripple.period': p.ripple_period,
-             'current_loop.bandwidth_hz': p.current_loop_bandwidth_hz,
-             'delay_samples': p.delay_samples, 'integration_substeps': p.substeps}
-    model = {'mass': m.mass, 'kf': m.motor_constant, 'damping': m.damping}
-    truth = {'theta1': p.damping / p.motor_constant, 'theta2': p.mass / p.motor_constant,
-             'phi': p.i_max}
-    return plant, model, truth
 
 
 def _noilc_summary(rms, floor):
@@ -260,9 +201,10 @@ def _training_trials(config, driver, noilc, fits):
     return summary, signals
 
 
-def _landscape(config, noilc, wiener):
+def _landscape(config, noilc, wiener, identification=None):
     """Return the cost landscape over (phi, theta2) at the optimal theta1 (Fig. 6)."""
-    sp = ProcessSensitivity.from_models(config.nominal_model, config.gains)
+    sp = ProcessSensitivity.from_nominal(identified_model(config, identification),
+                                         config.gains)
     f, r = noilc['feedforward'], noilc['reference']
     peak = float(np.max(np.abs(f)))
     n = config['reproduce']['landscape.points']
@@ -390,6 +332,10 @@ def run_experiment(config, driver, progress=print, config_path=None):
                'config': None if config_path is None else str(config_path),
                'version': __version__, 'plant': plant, 'model': model, 'truth': truth}
     trials = config['ilc_learner']['ilc.trials']
+    bode = None
+    if config['reproduce']['identify']:
+        progress('[0/6] identification of the nominal model (excitation trials)')
+        results['identification'], bode = identification_step(config, driver, progress)
     progress(f'[1/6] NOILC on the training task ({trials} trials)')
     driver.set_task(config.task)
     noilc = driver.noilc(trials)
@@ -404,14 +350,15 @@ def run_experiment(config, driver, progress=print, config_path=None):
     progress('[3/6] fitted feedforwards on the training task')
     results['training'], signals = _training_trials(config, driver, noilc, fits)
     progress('[4/6] cost landscape')
-    results['landscape'] = _landscape(config, noilc, fits['wiener'])
+    results['landscape'] = _landscape(config, noilc, fits['wiener'],
+                                      results.get('identification'))
     progress('[5/6] task flexibility (ILC-BF per reference)')
     results['task_flexibility'] = _task_flexibility(config, driver, progress)
     progress('[6/6] extrapolation to unseen references')
     results['extrapolation'] = _extrapolation(config, driver, fits)
     results['targets'] = _evaluate_targets(results)
     results['seconds'] = time.perf_counter() - t0
-    results['signals'] = signals
+    results['signals'] = {**signals, **bode_signals(bode)}
     return results
 
 
@@ -469,6 +416,7 @@ def _run(args, config, output, progress):
     write_fit_params(output / FILE_NAME, results['wiener_fit'])
     write_results(results, output)
     make_figures(results, results['signals'], output)
+    write_bode(results['signals'], output)
     write_report(results, output)
     return results
 

@@ -173,7 +173,7 @@ PARAMETERS = {
            choices=('nominal', 'zero')),
         _p('ilc.robust_filter', True, 'with an identified FRF, filter f after every NOILC '
            'update with the robustness filter Q designed from it'),
-        _p('ilc.robust_margin', 0.1, 'required robust convergence margin 1 - max |Q| rho_wc '
+        _p('ilc.robust_margin', 0.1, 'required robust convergence margin 1 - max(abs(Q) rho_wc) '
            '[-]', 0.01, 0.9),
         _p('ilc.robust_k_std', 3.0, 'width of the FRF uncertainty disk [standard '
            'deviations]', 0.0, 100.0),
@@ -220,6 +220,8 @@ PARAMETERS = {
         _p('extrapolation.accelerations', [30.0, 45.0, 70.0, 75.0],
            'their peak accelerations [m/s^2]', 1e-3, 1e4),
         _p('landscape.points', 41, 'grid points per axis of the cost landscape', 3, 401),
+        _p('identify', True, 'identify the nominal model from excitation trials first, then '
+           'run the experiment on the identified model'),
     ),
 }
 

@@ -17,11 +17,32 @@ from .feedforward import FeedforwardSpec
 from .identification import IdentificationError
 from .identify_run import robustness_filter_for, run_identification
 
-__all__ = ['LearningError', 'MachineSteps']
+__all__ = ['LearningError', 'MachineSteps', 'identification_reply']
 
 
 class LearningError(RuntimeError):
     """A learning step cannot run in the current state (the message says why)."""
+
+
+def identification_reply(result):
+    """
+    Return an identification as a plain dict: results.json keys plus the Bode data.
+
+    Parameters
+    ----------
+    result : wirebonder_ff.core.identification.IdentificationResult
+        The fit.
+
+    Returns
+    -------
+    dict
+        ``result.as_dict()`` and ``bode``: ``frequencies`` [Hz], ``frf``,
+        ``frf_std``, ``model_frf`` [m/A] (arrays).
+
+    """
+    return {**result.as_dict(),
+            'bode': {'frequencies': result.frequencies, 'frf': result.frf,
+                     'frf_std': result.frf_std, 'model_frf': result.model_frf}}
 
 
 class MachineSteps:
