@@ -145,12 +145,16 @@ def test_refuses_a_mode_at_the_band_edge():
 
 
 def test_refuses_a_model_form_that_does_not_fit():
-    # Three sample delays in the drive (outside the model form): a large misfit.
+    # Six sample delays in the drive (beyond the delays tried): a large misfit.
     ex, rec, _ = excitation_record({}, periods=3)
     sig = rec.signals.copy()
-    sig[4] = np.roll(sig[4], -3)     # u three samples ahead of what drove y
+    sig[4] = np.roll(sig[4], -6)     # u six samples ahead of what drove y
     with pytest.raises(IdentificationError, match='misfit|SNR'):
         identify(ex.design, sig, KF_CONFIGURED)
+    # Three are within the model form: identified as the input delay.
+    sig[4] = np.roll(rec.signals[4], -3)
+    res = identify(ex.design, sig, KF_CONFIGURED)
+    assert res.delay_samples == 3 and res.nominal_model().delay_samples == 3
 
 
 def test_identification_time():

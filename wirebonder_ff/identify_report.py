@@ -83,6 +83,7 @@ def identification_step(config, driver, progress):
             _with_truth(config, bode)
     bode = out.pop('bode', None)
     summary = {k: out.get(k) for k in _KEYS}
+    summary['delay_samples'] = out.get('delay_samples')
     summary['truth'] = truth
     summary['mass_over_kf_error'] = summary['mass_over_kf'] / truth['mass_over_kf'] - 1.0
     if truth['flex_modes'] and summary['flex_modes']:

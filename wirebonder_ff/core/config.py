@@ -168,6 +168,8 @@ PARAMETERS = {
            '(empty = rigid body; set by identify)', 1e-3, 1e5, max_length=8),
         _p('model.flex_damping', [], 'nominal flexible modes: relative damping [-], one per '
            'frequency', 1e-6, 10.0, max_length=8),
+        _p('model.delay_samples', 0, 'nominal input (computational and drive) delay '
+           '[samples] (set by identify)', 0, 100),
         _p('ilc.initial', 'nominal', 'first NOILC trial of a fresh learner: nominal (the '
            "model's rigid-body feedforward (d/Kf) v + (m/Kf) a) or zero (feedback only)",
            choices=('nominal', 'zero')),
@@ -461,7 +463,8 @@ def nominal_model_from(values, servo_rate_hz=None):
                         motor_constant=values['model.motor_constant'],
                         damping=values['model.damping'],
                         flex_frequency_hz=tuple(values.get('model.flex_frequency_hz', ())),
-                        flex_damping=tuple(values.get('model.flex_damping', ())), **rate)
+                        flex_damping=tuple(values.get('model.flex_damping', ())),
+                        delay_samples=values.get('model.delay_samples', 0), **rate)
 
 
 def task_from(values, prefix='task.'):

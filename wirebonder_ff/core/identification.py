@@ -69,7 +69,7 @@ what the drive was commanded, including the actuator clip, and it does not
 rely on the controller running exactly the Tustin PID of the configuration.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import math
 import time
 
@@ -82,7 +82,7 @@ from .nominal import _continuous, discrete_frequency_response, NominalModel
 
 __all__ = ['IdentificationError', 'ExcitationDesign', 'Excitation', 'design_excitation',
            'predict_excitation_velocity', 'FrfEstimate', 'estimate_frf',
-           'IdentificationResult', 'fit_nominal_model', 'identify']
+           'IdentificationResult', 'fit_nominal_model', 'fit_rigid_and_modes', 'identify']
 
 
 class IdentificationError(ValueError):
@@ -591,6 +591,8 @@ class IdentificationResult:
         Time of the estimate and fit [s].
     parameter_std : dict
         Standard deviations from the Jacobian (``mass_over_kf``, ...).
+    delay_samples : int
+        Input delay of the model [samples].
 
     """
 
@@ -608,6 +610,7 @@ class IdentificationResult:
     order_costs: list = field(default_factory=list)
     seconds: float = 0.0
     parameter_std: dict = field(default_factory=dict)
+    delay_samples: int = 0
 
     @property
     def mass(self):
@@ -625,6 +628,7 @@ class IdentificationResult:
                             damping=self.damping,
                             flex_frequency_hz=tuple(f for f, _ in self.flex_modes),
                             flex_damping=tuple(z for _, z in self.flex_modes),
+                            delay_samples=int(self.delay_samples),
                             servo_rate_hz=1.0 / self.sample_time)
 
     def as_parameters(self):
@@ -636,12 +640,13 @@ class IdentificationResult:
         dict
             ``model.mass`` [kg], ``model.damping`` [N s/m] (with the configured
             Kf), ``model.flex_frequency_hz`` [Hz] and ``model.flex_damping`` [-]
-            (lists, possibly empty).
+            (lists, possibly empty), ``model.delay_samples``.
 
         """
         return {'model.mass': float(self.mass), 'model.damping': float(self.damping),
                 'model.flex_frequency_hz': [float(f) for f, _ in self.flex_modes],
-                'model.flex_damping': [float(z) for _, z in self.flex_modes]}
+                'model.flex_damping': [float(z) for _, z in self.flex_modes],
+                'model.delay_samples': int(self.delay_samples)}
 
     def as_dict(self):
         """Return the results.json entry ``identification``."""
@@ -679,8 +684,63 @@ def _smoothed_std(est, width=9):
     return g_abs * np.sqrt(np.maximum(rel, 1e-30))
 
 
-def fit_nominal_model(est, motor_constant, max_modes=3, min_snr=10.0, max_fit_error=0.1,
-                      order_gain=0.2, edge_fraction=0.03, min_zeta=1e-3, max_zeta=0.5):
+def fit_nominal_model(est, motor_constant, max_delay=3, **options):
+    """
+    Fit the model with an integer input delay of 0 .. ``max_delay`` samples.
+
+    For every candidate delay ``nd`` the measured FRF is advanced by it
+    (``P e^{j w Ts nd}``) and :func:`fit_rigid_and_modes` fits the rest; the fit
+    with the smallest weighted misfit (``chi2``) among those not refused wins.
+    A computational or drive delay is a pure phase lag ``w Ts nd`` that neither
+    the rigid body nor a flexible mode can mimic.
+
+    Parameters
+    ----------
+    est : FrfEstimate
+        The measured FRF.
+    motor_constant : float
+        Configured Kf [N/A].
+    max_delay : int
+        Largest delay tried [samples], >= 0.
+    **options
+        Passed to :func:`fit_rigid_and_modes`.
+
+    Returns
+    -------
+    IdentificationResult
+        With ``delay_samples``; ``frf`` is the measurement as given and
+        ``model_frf`` includes the delay.
+
+    Raises
+    ------
+    IdentificationError
+        When every candidate delay is refused (the zero-delay reason).
+
+    """
+    best, first_error = None, None
+    lag = np.exp(-2j * np.pi * np.asarray(est.frequencies, dtype=float) * est.sample_time)
+    for nd in range(int(max_delay) + 1):
+        shifted = replace(est, frf=np.asarray(est.frf) / lag ** nd)
+        try:
+            res = fit_rigid_and_modes(shifted, motor_constant, **options)
+        except IdentificationError as err:
+            # Report the zero-delay reason, unless it is only the symptom of a
+            # wrong delay (a low-frequency phase that is not a mass's).
+            if first_error is None or 'not that of a mass' in str(first_error):
+                first_error = err
+            continue
+        if best is None or res.chi2 < best.chi2:
+            res.delay_samples = nd
+            best = res
+    if best is None:
+        raise first_error
+    best.frf = np.asarray(est.frf)
+    best.model_frf = best.model_frf * lag ** best.delay_samples
+    return best
+
+
+def fit_rigid_and_modes(est, motor_constant, max_modes=3, min_snr=10.0, max_fit_error=0.1,
+                        order_gain=0.2, edge_fraction=0.03, min_zeta=1e-3, max_zeta=0.5):
     """
     Fit m/Kf, d/Kf and up to ``max_modes`` flexible modes to a measured FRF.
 

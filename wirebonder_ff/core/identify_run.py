@@ -140,6 +140,8 @@ def run_identification(backend, settings, model, gains=None, progress=None):
     wirebonder_ff.core.identification.IdentificationResult
         The fit; ``seconds`` is the wall time of the estimate and fit.
 
+    ``result.full_frf`` is the whole measured FRF (the robustness filter uses it).
+
     When the predicted peak velocity of the excitation's response exceeds 0.9 x
     ``identify.velocity`` (a lighter or stronger axis than the default), the
     multisine's amplitude is lowered in proportion (the travel stays).
@@ -178,15 +180,17 @@ def run_identification(backend, settings, model, gains=None, progress=None):
             progress(j, rec)
     t0 = time.perf_counter()
     est = estimate_frf(plans[0].design, records)
+    options = {'max_modes': int(settings['identify.max_modes']),
+               'max_fit_error': settings['identify.max_fit_error']}
     try:
-        result = fit_nominal_model(est, model.motor_constant,
-                                   max_modes=int(settings['identify.max_modes']),
-                                   max_fit_error=settings['identify.max_fit_error'])
+        result = fit_nominal_model(est, model.motor_constant, **options)
     except IdentificationError as err:
         err.frf = est   # the measurement stands; the model form does not fit it
         raise
+    result.full_frf = est   # the whole measured band, for the robustness filter
     result.seconds = time.perf_counter() - t0
     return result
+
 
 
 def robustness_filter_for(identification, model, gains, wf_relative, margin, k_std):
@@ -228,6 +232,7 @@ def identification_state(result):
                      result.model_frf.real, result.model_frf.imag])
     header = {**result.as_dict(), 'motor_constant': float(result.motor_constant),
               'sample_time': float(result.sample_time),
+              'delay_samples': int(result.delay_samples),
               'chi2': float(result.chi2) if math.isfinite(result.chi2) else None,
               'parameter_std': dict(result.parameter_std)}
     return arr, header
@@ -259,4 +264,5 @@ def identification_from_state(arr, header):
         sample_time=float(header['sample_time']),
         chi2=math.nan if chi2 is None else float(chi2),
         seconds=float(header.get('seconds', 0.0)),
+        delay_samples=int(header.get('delay_samples', 0)),
         parameter_std=dict(header.get('parameter_std') or {}))

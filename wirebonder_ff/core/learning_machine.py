@@ -36,11 +36,11 @@ def identification_reply(result):
     Returns
     -------
     dict
-        ``result.as_dict()`` and ``bode``: ``frequencies`` [Hz], ``frf``,
+        ``result.as_dict()``, ``delay_samples`` and ``bode``: ``frequencies`` [Hz], ``frf``,
         ``frf_std``, ``model_frf`` [m/A] (arrays).
 
     """
-    return {**result.as_dict(),
+    return {**result.as_dict(), 'delay_samples': int(result.delay_samples),
             'bode': {'frequencies': result.frequencies, 'frf': result.frf,
                      'frf_std': result.frf_std, 'model_frf': result.model_frf}}
 
@@ -70,8 +70,7 @@ class MachineSteps:
     def _design_robustness(self, run, gains):
         """Design Q for the solver's wf from the identified FRF (or none)."""
         run.robustness = None
-        frf = self.identification if self.identification is not None else \
-            self.measured_frf
+        frf = self.measured_frf if self.measured_frf is not None else self.identification
         if frf is not None and self.robust_filter:
             model = replace(self.nominal_model, servo_rate_hz=1.0 / run.sp.sample_time)
             run.robustness = robustness_filter_for(
@@ -148,7 +147,7 @@ class MachineSteps:
             self._models = {}
             raise
         self.identification = result
-        self.measured_frf = None
+        self.measured_frf = getattr(result, 'full_frf', None)
         self.nominal_model = replace(result.nominal_model(),
                                      servo_rate_hz=self.nominal_model.servo_rate_hz)
         self._models = {}

@@ -38,6 +38,9 @@ class NominalModel:
         Their relative damping zeta [-], each > 0, same length.
     servo_rate_hz : float
         Sample rate [Hz].
+    delay_samples : int
+        Input (transport) delay [samples], >= 0: ``z^-delay`` in front of the
+        ZOH model.
 
     """
 
@@ -47,6 +50,7 @@ class NominalModel:
     flex_frequency_hz: tuple = ()
     flex_damping: tuple = ()
     servo_rate_hz: float = 2000.0
+    delay_samples: int = 0
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
@@ -68,6 +72,10 @@ class NominalModel:
         for z in zetas:
             if not (math.isfinite(z) and z > 0.0):
                 raise ValueError(f'flex_damping = {z!r} must be finite and > 0')
+        if int(self.delay_samples) != self.delay_samples or not 0 <= self.delay_samples <= 100:
+            raise ValueError(f'delay_samples = {self.delay_samples!r} must be an integer in '
+                             '[0, 100]')
+        object.__setattr__(self, 'delay_samples', int(self.delay_samples))
         object.__setattr__(self, 'flex_frequency_hz', freqs)
         object.__setattr__(self, 'flex_damping', zetas)
 
@@ -131,9 +139,21 @@ class NominalModel:
                            self.flex_damping)
 
     def discrete(self):
-        """ZOH model ``(Ad, Bd, Cd, Dd)`` at the servo rate."""
+        """ZOH model ``(Ad, Bd, Cd, Dd)`` at the servo rate, the delay as shift states last."""
         ad, bd, cd, dd, _ = cont2discrete(self.continuous(), self.sample_time, method='zoh')
-        return ad, bd, cd, dd
+        nd = self.delay_samples
+        if nd == 0:
+            return ad, bd, cd, dd
+        n = ad.shape[0]
+        a = np.zeros((n + nd, n + nd))
+        a[:n, :n] = ad
+        a[:n, n + nd - 1:] = bd          # the oldest shift state drives the plant
+        for i in range(nd - 1):
+            a[n + i + 1, n + i] = 1.0    # shift: s_(i+1) <- s_i
+        b = np.zeros((n + nd, 1))
+        b[n, 0] = 1.0                    # the newest command enters s_0
+        c = np.hstack([cd, np.zeros((1, nd))])
+        return a, b, c, dd
 
     def frequency_response(self, frequencies_hz):
         """
