@@ -56,6 +56,10 @@ ilc_learner:
     model.mass: 0.93             # kg, nominal model (3 % off the truth)
     model.motor_constant: 14.6   # N/A
     model.damping: 2.5           # N s/m
+    model.delay_samples: 0       # samples, nominal input delay (set by identify)
+    ilc.initial: nominal         # nominal (F(theta_nom) r) | zero (feedback only)
+    ilc.robust_filter: true      # robustness filter Q from the identified FRF
+    ilc.robust_margin: 0.1
     ilc.trials: 15
     ilc.wf_relative: 1.0e-6      # wf = wf_relative * we * max|SP_hat|^2
     ilc.we: 1.0
@@ -64,6 +68,9 @@ ilc_learner:
     ilc_bf.w_relative: 1.0e-8
     fit.grid_points: 24
     trial_timeout: 60.0          # s, per trial
+    identify.velocity: 0.015     # m/s, out-and-back move of the excitation
+    identify.peak_fraction: 0.1  # multisine peak / min(identify.i_max, u_max)
+    identify.i_max: 10.0         # A, rough saturation current
 
 reproduce:
   ros__parameters:
@@ -77,3 +84,4 @@ reproduce:
     extrapolation.distances: [0.006, 0.012, 0.016, 0.008]
     extrapolation.accelerations: [30.0, 45.0, 70.0, 75.0]
     landscape.points: 41
+    identify: true               # identify the nominal model first (excitation trials)

@@ -119,7 +119,10 @@ def _robust(report):
     if report is None:
         return 'n/a', 'n/a'
     cutoff = report['cutoff_hz']
-    return ('none' if cutoff is None else f'{cutoff:.0f} Hz'), f'{report["margin"]:.2f}'
+    shown = 'none' if cutoff is None else f'{cutoff:.0f} Hz'
+    if not report.get('applied', True):
+        shown += ' (off)'
+    return shown, f'{report["margin"]:.2f}'
 
 
 def print_table(rows):

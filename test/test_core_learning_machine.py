@@ -119,7 +119,7 @@ def test_noilc_after_identify_reports_its_robust_margin():
     driver, _ = _identified_flex()
     driver.learner.run_ilc(driver.backend, 2)
     report = driver.learner.robustness_report()
-    assert report is not None and report['margin'] >= 0.1
+    assert report is not None and report['margin'] >= 0.1 and report['applied']
     assert report['wf_relative'] == driver.learner.wf_relative
     assert any(e.startswith('robustness filter') for e in driver.learner.events)
 
@@ -144,6 +144,7 @@ def test_a_refused_fit_keeps_the_model_and_the_filter_uses_the_measured_frf():
     # Plain NOILC would not be robustly convergent against the measurement; Q is.
     assert rf.margin_without_filter < 0.0 and rf.cutoff_hz is not None
     assert rf.margin >= 0.1 and rf.cutoff_hz < 0.5 / driver.backend.sample_time
+    assert driver.learner.robustness_report()['applied']
     # The end window keeps NOILC's own values (near zero), not the filter's smear.
     f = driver.learner.next_feedforward
     settle = driver.backend.settle_samples

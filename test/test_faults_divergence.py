@@ -2,8 +2,9 @@
 Diverging NOILC: a badly wrong nominal model; the divergence guard rolls back and reports.
 
 Found offline first (the core: SimulationBackend + FeedforwardLearner, the short task,
-10 mm error limit unless said, from feedback only: ``ilc.initial: zero``): with the learner's ``model.mass`` far from the truth,
-plain NOILC (guard off) makes the error grow trial over trial. At high frequencies
+10 mm error limit unless said, from feedback only: ``ilc.initial: zero``): with the
+learner's ``model.mass`` far from the truth, plain NOILC (guard off) makes the error grow
+trial over trial. At high frequencies
 SP / SP_hat is about m_hat / m; the update converges only where |1 - m_hat / m| < 1,
 and a model far too light converges in the low band, then lets the error creep back:
 

@@ -39,7 +39,7 @@ import numpy as np
 
 from .config import node_defaults
 from .identification import (design_excitation, estimate_frf, fit_nominal_model,
-                             FrfEstimate, IdentificationError, IdentificationResult,
+                             IdentificationError, IdentificationResult,
                              predict_excitation_velocity)
 from .robustness import design_robustness_filter
 from .sensitivity import ProcessSensitivity
@@ -190,7 +190,6 @@ def run_identification(backend, settings, model, gains=None, progress=None):
     result.full_frf = est   # the whole measured band, for the robustness filter
     result.seconds = time.perf_counter() - t0
     return result
-
 
 
 def robustness_filter_for(identification, model, gains, wf_relative, margin, k_std):

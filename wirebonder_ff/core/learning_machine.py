@@ -13,6 +13,8 @@ every NOILC update.
 from dataclasses import replace
 import math
 
+import numpy as np
+
 from .feedforward import FeedforwardSpec
 from .identification import IdentificationError
 from .identify_run import robustness_filter_for, run_identification
@@ -68,20 +70,30 @@ class MachineSteps:
         return FeedforwardSpec('linear', theta=(m.damping_over_kf, m.mass_over_kf))
 
     def _design_robustness(self, run, gains):
-        """Design Q for the solver's wf from the identified FRF (or none)."""
-        run.robustness = None
+        """
+        Design Q for the solver's wf from the measured FRF (or none).
+
+        Q is applied only when it meets ``robust_margin``: where the condition
+        fails at low frequencies (a low-pass cannot help there; typically the
+        lowest lines of a noisy FRF) plain NOILC with the divergence guard runs.
+        """
+        run.robustness = rf = None
         frf = self.measured_frf if self.measured_frf is not None else self.identification
         if frf is not None and self.robust_filter:
             model = replace(self.nominal_model, servo_rate_hz=1.0 / run.sp.sample_time)
-            run.robustness = robustness_filter_for(
-                frf, model, gains, run.solver.wf_relative,
-                self.robust_margin, self.robust_k_std)
-            rf = run.robustness
+            rf = robustness_filter_for(frf, model, gains, run.solver.wf_relative,
+                                       self.robust_margin, self.robust_k_std)
+            applied = rf.margin >= self.robust_margin
+            run.robustness = rf if applied else None
+            worst = rf.frequencies[int(np.argmax(rf.q_gain * rf.rho_worst))]
             self.events.append(
                 f'robustness filter: cutoff {rf.cutoff_hz or math.inf:.4g} Hz, margin '
-                f'{rf.margin:.3g} (without it {rf.margin_without_filter:.3g}); wf_relative '
-                f'{rf.required_wf_relative:.3g} would do without it')
-        self.robustness = run.robustness
+                f'{rf.margin:.3g} (without it {rf.margin_without_filter:.3g}, worst at '
+                f'{worst:.4g} Hz); wf_relative {rf.required_wf_relative:.3g} would do '
+                'without it' + ('' if applied else '; not applied: no cutoff meets the '
+                                'margin'))
+        self.robustness = rf
+        self._robustness_applied = run.robustness is not None
 
     def robustness_report(self):
         """
@@ -89,9 +101,13 @@ class MachineSteps:
 
         ``cutoff_hz`` (None: no filter needed), ``margin`` (``1 - max |Q| rho_wc``,
         > 0: robust monotonic convergence within the FRF's uncertainty),
-        ``margin_without_filter``, ``wf_relative``, ``required_wf_relative``.
+        ``margin_without_filter``, ``wf_relative``, ``required_wf_relative``,
+        ``applied`` (False when no cutoff meets the margin: plain NOILC ran).
         """
-        return None if self.robustness is None else self.robustness.as_dict()
+        if self.robustness is None:
+            return None
+        return {**self.robustness.as_dict(),
+                'applied': bool(getattr(self, '_robustness_applied', False))}
 
     def _filtered(self, run, f):
         """Apply Q to an updated f; the end window keeps NOILC's own values (zero)."""
