@@ -223,5 +223,6 @@ def test_learner_starts_on_a_bad_state_file_moves_it_aside_and_learns(tmp_path):
         # Learned from scratch, and persisted as a valid state again.
         arrays, header = load_state(folder / STATE)
         assert len(header['noilc_rms']) == 2 and 'next_feedforward' in arrays
-    # Each run_ilc started from scratch: its first trial had no feedforward.
-    assert [r.meta['feedforward'] for r in records] == ['none', 'ilc'] * len(names)
+    # Each run_ilc started from scratch: its first trial ran the nominal model's
+    # rigid-body feedforward (ilc.initial: nominal, the controller's linear mode).
+    assert [r.meta['feedforward'] for r in records] == ['linear', 'ilc'] * len(names)
