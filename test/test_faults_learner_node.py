@@ -126,7 +126,7 @@ def test_trials_with_lost_samples_are_run_but_not_learned_from(tmp_path, field):
         events[1].startswith('trial 3: '), events
     # The f of trial 2 is run again in trial 3 and in trial 4, then learned from.
     signals = [spec.signal for spec in backend.specs]
-    assert backend.specs[0].mode == 'none' and signals[1] == signals[2] == signals[3]
+    assert backend.specs[0].mode == 'linear' and signals[1] == signals[2] == signals[3]
     assert len(node.learner.noilc_rms) == 4
     assert node.learner.feedforward.tolist() == list(signals[3])
 

@@ -201,7 +201,7 @@ def test_realtime_lost_samples_are_counted_and_not_learned_from(tmp_path):
     for record in records:
         meta = record.meta
         assert not meta['aborted'], meta
-        assert meta['feedforward'] == 'none', meta  # nothing was learned
+        assert meta['feedforward'] == 'linear', meta  # nothing learned: f0 again
         assert meta['lost'] > 0.01 * meta['samples'], meta
         assert record.signals.shape[1] == meta['samples']
     assert counts['encoder_raw'][1] > 0, counts
