@@ -158,7 +158,7 @@ def test_a_state_file_with_our_tag_but_a_malformed_header_is_moved_aside(tmp_pat
 def test_a_failed_run_ilc_reports_its_trials_and_events(tmp_path):
     with ros_context() as ros:
         backend = CoreBackend(controller={'error_limit': 0.01})
-        node = learner_node(ros, tmp_path, backend, ilc__trials=12,
+        node = learner_node(ros, tmp_path, backend, ilc__trials=12, ilc__initial='zero',
                             model__mass=4.0 * 0.93)  # diverges (test_faults_divergence)
         client = NodeClient(ros)
         ok, reply = client.trigger('ilc_learner/run_ilc', timeout=60.0)
