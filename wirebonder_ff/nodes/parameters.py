@@ -41,6 +41,10 @@ def _descriptor(table, spec):
         text += f' ({" | ".join(spec.choices)})'
     desc = ParameterDescriptor(description=text, read_only=read_only)
     default = spec.default
+    if isinstance(default, list) and not default:
+        # rclpy types an empty list as a byte array and then refuses doubles: let
+        # the type follow the value (check_value still requires a list of doubles).
+        desc.dynamic_typing = True
     if isinstance(default, bool) or isinstance(default, (str, list)):
         if isinstance(default, list) and math.isfinite(spec.low):
             desc.additional_constraints = f'each value in [{spec.low:g}, {spec.high:g}], ' \
