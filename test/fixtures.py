@@ -69,7 +69,7 @@ def shared_learner(nominal_model, wf_relative=1e-6, **kwargs):
         _LEARNERS[key] = FeedforwardLearner(nominal_model, wf_relative=wf_relative)
     learner = _LEARNERS[key]
     learner.reset()
-    defaults = {'divergence_factor': 2.0, 'max_rollbacks': 3}
+    defaults = {'divergence_factor': 2.0, 'max_rollbacks': 3, 'initial': 'nominal'}
     for name, value in {**defaults, **kwargs}.items():
         setattr(learner, name, value)
     return learner
@@ -77,7 +77,7 @@ def shared_learner(nominal_model, wf_relative=1e-6, **kwargs):
 
 def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
                   mass_error=None, error_limit=2e-3, trials=10, fit=True, guard=True,
-                  delay_samples=None):
+                  delay_samples=None, initial='nominal'):
     """
     NOILC (and the Wiener fit) on the two-move task for one variation of the plant.
 
@@ -100,6 +100,8 @@ def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
         Keep the learner's divergence guard (rollback); False disables it.
     delay_samples : int or None
         The loop delay ``servo.delay_samples``; None keeps the default.
+    initial : str
+        ``ilc.initial`` of the learner: ``nominal`` or ``zero`` (feedback only).
 
     Returns
     -------
@@ -122,8 +124,8 @@ def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
     cfg = small_config(dict(TWO_MOVES, error_limit=error_limit, **loop), dict(plant, **loop),
                        learner_params)
     backend = SimulationBackend(cfg)
-    learner = shared_learner(cfg.nominal_model, **({} if guard else
-                                                   {'divergence_factor': math.inf}))
+    learner = shared_learner(cfg.nominal_model, initial=initial,
+                             **({} if guard else {'divergence_factor': math.inf}))
     last = {}
     rms = learner.run_ilc(backend, trials, progress=lambda j, rec: last.update(rec=rec))
     floor = noise_floor(cfg)

@@ -128,7 +128,7 @@ def test_trials_with_lost_samples_are_run_but_not_learned_from(tmp_path, field):
         events[1].startswith('trial 3: '), events
     # The f of trial 2 is run again in trial 3 and in trial 4, then learned from.
     signals = [spec.signal for spec in backend.specs]
-    assert backend.specs[0].mode == 'none' and signals[1] == signals[2] == signals[3]
+    assert backend.specs[0].mode == 'linear' and signals[1] == signals[2] == signals[3]
     assert len(node.learner.noilc_rms) == 4
     assert node.learner.feedforward.tolist() == list(signals[3])
 
@@ -174,7 +174,7 @@ def test_a_state_file_with_our_tag_but_a_malformed_header_is_moved_aside(tmp_pat
 def test_a_failed_run_ilc_reports_its_trials_and_events(tmp_path):
     with ros_context() as ros:
         backend = CoreBackend(controller={'error_limit': 0.01})
-        node = learner_node(ros, tmp_path, backend, ilc__trials=12,
+        node = learner_node(ros, tmp_path, backend, ilc__trials=12, ilc__initial='zero',
                             model__mass=4.0 * 0.93)  # diverges (test_faults_divergence)
         client = NodeClient(ros)
         ok, reply = client.trigger('ilc_learner/run_ilc', timeout=60.0)

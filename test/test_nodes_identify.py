@@ -11,30 +11,23 @@ Identification through the node set: excitation trials and ``/ilc_learner/identi
 - ``/ilc_learner/identify`` on a plant with a flexible mode identifies it (3 %) and
   m/Kf (2 %) and shows the model as the learner's parameters; it is refused while busy
   and when the plant is too noisy for a fit, and the learner keeps its model then.
-
-Until :meth:`FeedforwardLearner.identify` exists in core/learning.py the learner runs
-with the minimal stand-in of test/identify_standin.py (the core fit on one excitation
-trial); afterwards the installed ``ilc_learner``.
 """
 
 import contextlib
-import sys
 import threading
 
 from node_client import config_dict, node_command, node_set, write_config
 import numpy as np
 import pytest
-from ros_harness import launched, REPO_ROOT, ros_context
+from ros_harness import launched, ros_context
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedforward import FeedforwardSpec
 from wirebonder_ff.core.identification import design_excitation
-from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.simulated_backend import SimulationBackend
 import yaml
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
-HAS_IDENTIFY = hasattr(FeedforwardLearner, 'identify')
 FLEX = {'flex_frequency_hz': 400.0, 'flex_damping': 0.02, 'seed': 5}
 MODEL = ['model.mass', 'model.damping', 'model.motor_constant']
 
@@ -61,13 +54,8 @@ def _backend(ros):
 
 @contextlib.contextmanager
 def _with_learner(ros, params):
-    """Plant and controller from the install tree, the learner (or its stand-in)."""
-    if HAS_IDENTIFY:
-        cmd = node_command('ilc_learner', params)
-    else:
-        node_command('ilc_learner')  # skips without an install tree
-        cmd = [sys.executable, str(REPO_ROOT / 'test' / 'identify_standin.py'),
-               '--ros-args', '--params-file', str(params)]
+    """Plant and controller from the install tree, then the learner."""
+    cmd = node_command('ilc_learner', params)
     with node_set(ros, params, ('plant_simulator', 'controller')) as (client, procs):
         with launched([cmd], ros.env, names=['ilc_learner']) as (learner,):
             client.procs.append(learner)
@@ -155,12 +143,10 @@ def test_identify_service_finds_the_flexible_mode_and_sets_the_model(tmp_path):
     assert model['model.mass'] == pytest.approx(kf * ident['mass_over_kf'], rel=1e-9)
     assert model['model.damping'] == pytest.approx(kf * ident['damping_over_kf'], rel=1e-9)
     assert reply['parameters']['model.mass'] == model['model.mass']
-    if HAS_IDENTIFY:
-        assert flex == ['model.flex_frequency_hz', 'model.flex_damping']
+    assert flex == ['model.flex_frequency_hz', 'model.flex_damping']
     for name, key in (('model.flex_frequency_hz', 'frequency_hz'),
                       ('model.flex_damping', 'damping')):
-        if name in flex_values:
-            assert flex_values[name] == pytest.approx([mode[key]], rel=1e-9)
+        assert flex_values[name] == pytest.approx([mode[key]], rel=1e-9)
     assert task == {'task.kind': 'moves', 'feedforward.mode': 'none'}
     assert any(p.get('call') == 'identify' and 'trial' in p for p in progress), progress
     assert list(tmp_path.rglob('learner_state.npz')), 'no state saved'

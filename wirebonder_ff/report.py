@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .figures import FIGURES
+from .identify_report import identification_section
 
 __all__ = ['write_results', 'write_report', 'target_rows', 'targets_table']
 
@@ -203,6 +204,7 @@ def write_report(results, output_dir):
         if key == 'fig5b' and not results.get('models'):
             continue
         parts += [f'![Fig. {key[3:]}]({name})', '', f'*{caption}*', '']
+    parts += identification_section(results, output_dir)
     path = output_dir / 'report.md'
     path.write_text('\n'.join(parts), encoding='utf-8')
     return path
