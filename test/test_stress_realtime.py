@@ -40,12 +40,7 @@ def _config(rate):
 
 
 @pytest.mark.timeout(60)
-@pytest.mark.parametrize('rate', [
-    pytest.param(2000.0, marks=pytest.mark.xfail(
-        reason='open: at 2 kHz realtime no plant_simulator diagnostics reach the test '
-        '(also without stress, scripts/soak.py --mode realtime): its timers look starved',
-        strict=False)),
-    1000.0])
+@pytest.mark.parametrize('rate', [2000.0, 1000.0])
 def test_two_busy_loops_beside_the_realtime_node_set_for_a_run_ilc(tmp_path, rate):
     u_max = node_defaults('controller')['u_max']
     timeout = node_defaults('plant_simulator')['command_timeout']
