@@ -97,7 +97,12 @@ def test_late_commands_are_counted_only_for_recorded_samples():
 def test_homing_that_cannot_follow_aborts_safely():
     # A homing acceleration far beyond u_max's reach cannot be tracked: the homing
     # move itself aborts at the error limit (an empty record, command ramped to zero).
-    data = config_dict(controller={'homing.acceleration': 5e3, 'homing.settle': 0.0})
+    # A 1 mm limit: the stage is thrown farther (12.8 mm at the default loop delay d = 1),
+    # so the shortest homing move (10 samples) cannot be followed within the limit; with
+    # the 2 mm default and d = 1 the aborted stage comes to 2.9 mm, moving back, and the
+    # homing error peaks at 1.7 mm.
+    data = config_dict(controller={'homing.acceleration': 5e3, 'homing.settle': 0.0,
+                                   'error_limit': 1e-3})
     config = config_from_dict(data)
     backend = SimulationBackend(config)
     n = backend.reference.size
@@ -105,6 +110,8 @@ def test_homing_that_cannot_follow_aborts_safely():
     backend.run(FeedforwardSpec('ilc', signal=tuple(np.where(np.arange(n) < 200, u_max,
                                                              0.0))))
     rec = backend.run(FeedforwardSpec('none'))
+    error_limit = config['controller']['error_limit']
+    assert abs(rec.meta['homed_from'] - backend.reference[0]) > 5.0 * error_limit, rec.meta
     assert rec.meta['aborted'] and 'homing' in rec.meta['abort_reason'], rec.meta
     assert rec.signals.shape[1] == 0
     assert backend.loop.controller.last_command == 0.0  # the abort ramp ended at zero
