@@ -231,7 +231,8 @@ class FeedforwardLearner(MachineSteps):
                                  'bases': list(r.bases), 'nonlinearity': r.nonlinearity}
                              for m, r in self.ilc_bf.items()},
                   'models': self.models.as_results() if self.models else None,
-                  'identification': ident}
+                  'identification': ident,
+                  'delay_samples': int(self.delay_samples)}
         if self.learned_under is not None:
             header['learned_under'] = dict(self.learned_under, **(
                 {'task': self.task_id} if self.task_id is not None else {}))
@@ -261,6 +262,10 @@ class FeedforwardLearner(MachineSteps):
         if self.learned_under is not None and not isinstance(self.learned_under, dict):
             raise ValueError('state: learned_under is not a mapping')
         self.noilc_rms = [float(v) for v in header.get('noilc_rms', [])]
+        delay = header.get('delay_samples', 0)  # a file without it: learned at d = 0
+        if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
+            raise ValueError(f'state: delay_samples = {delay!r} is not an integer >= 0')
+        self.delay_samples = delay  # what fit() uses by default, as after run_ilc
         if header.get('wiener'):
             self.wiener = WienerFit.from_dict(header['wiener'])
         if header.get('linear'):
