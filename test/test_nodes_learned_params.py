@@ -39,12 +39,15 @@ def test_controller_starts_with_the_learned_params_file(tmp_path, namespace):
             got = client.get_parameters('controller', NAMES)
             assert got == {'feedforward.mode': 'wiener', 'feedforward.theta': theta,
                            'feedforward.phi': phi}, client.logs()
+            # The model feedforward acts on the reference previewed by the loop delay.
+            delay = client.get_parameters('controller', ['servo.delay_samples'])
+            assert delay == {'servo.delay_samples': 1}  # the default: the preview is on
             records = client.collect_records()
             rec = client.run_trial(records)
             assert rec.meta['trial_id'] == 1 and rec.meta['feedforward'] == 'wiener'
             assert rec.meta['theta'] == theta and rec.meta['phi'] == phi
             f, _ = compute_feedforward(FeedforwardSpec('wiener', theta=tuple(theta), phi=phi),
-                                       rec.r, 1.0 / 2000.0)
+                                       rec.r, 1.0 / 2000.0, delay['servo.delay_samples'])
             assert np.allclose(rec.f, f, rtol=1e-12, atol=0.0)
             assert np.max(np.abs(rec.f)) > 1.0  # the feedforward is really on
 
