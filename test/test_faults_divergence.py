@@ -2,7 +2,11 @@
 Diverging NOILC: a badly wrong nominal model; the divergence guard rolls back and reports.
 
 Found offline first (the core: SimulationBackend + FeedforwardLearner, the short task,
-10 mm error limit unless said, from feedback only: ``ilc.initial: zero``): with the
+10 mm error limit unless said, from feedback only: ``ilc.initial: zero``, loop delay
+``servo.delay_samples: 0``; at the default d = 1 the 0.1 x model's SP_hat (the gains
+with a model ten times too light, plus z^-1) is an unstable closed loop, which the
+learner refuses before any trial, and 4 x with the 2 mm limit aborts one trial
+earlier; the guard is what is tested here, not the delay): with the
 learner's ``model.mass`` far from the truth, plain NOILC (guard off) makes the error grow
 trial over trial. At high frequencies
 SP / SP_hat is about m_hat / m; the update converges only where |1 - m_hat / m| < 1,
@@ -42,8 +46,9 @@ NOMINAL_MASS = 0.93  # the default nominal model (+3 %)
 
 
 def _data(mass_factor, trials=10, error_limit=None):
-    controller = {} if error_limit is None else {'error_limit': error_limit}
-    return config_dict(controller=controller,
+    loop = {'servo.delay_samples': 0}  # see the module docstring
+    controller = dict(loop, **({} if error_limit is None else {'error_limit': error_limit}))
+    return config_dict(plant=loop, controller=controller,
                        learner={'model.mass': NOMINAL_MASS * mass_factor,
                                 'ilc.trials': trials, 'ilc.initial': 'zero'})
 
