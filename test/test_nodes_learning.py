@@ -41,13 +41,20 @@ def test_run_ilc_fit_wiener_run_ilc_bf_recover_the_plant(tmp_path):
             assert fit['applied'] is True
             assert fit['linear']['phi'] is None and len(fit['linear']['theta']) == 2
 
-            # `ros2 param get /controller ...`: the fit was applied.
+            # `ros2 param get /controller ...`: the best model by cross-validation was
+            # applied; the paper's class applies the paper's fit (the one reported as
+            # `wiener`), any other class its own fit.
             applied = client.get_parameters('controller', ['feedforward.mode',
                                                            'feedforward.phi',
-                                                           'feedforward.theta'])
+                                                           'feedforward.theta',
+                                                           'feedforward.bases'])
+            best = fit['models'][fit['best_model']]
+            chosen = fit['wiener'] if best['bases'] == ['velocity', 'acceleration'] and \
+                best['nonlinearity'] == 'atanh' else best['parameters']
             assert applied['feedforward.mode'] == 'wiener'
-            assert applied['feedforward.phi'] == pytest.approx(phi, rel=1e-12)
-            assert applied['feedforward.theta'] == pytest.approx(theta, rel=1e-12)
+            assert applied['feedforward.bases'] == best['bases'], fit['best_model']
+            assert applied['feedforward.phi'] == pytest.approx(chosen['phi'], rel=1e-12)
+            assert applied['feedforward.theta'] == pytest.approx(chosen['theta'], rel=1e-12)
 
             print('run_ilc', noilc['seconds'], 'fit', fit['seconds'], fit['wiener']['seconds'])
             ok, bf = client.trigger('ilc_learner/run_ilc_bf', timeout=60.0)
