@@ -303,19 +303,33 @@ def test_learn_from_bag_needs_noilc_trials(tmp_path):
 def test_reproduce_records_every_trial_and_learn_agrees(tmp_path):
     from wirebonder_ff.reproduce import main as reproduce_main
     from ros_harness import REPO_ROOT
-    config = str(REPO_ROOT / 'config' / 'wirebonder_ff.yaml')
+    # learn has no identification step yet (excitation trials are not learned from), so
+    # the run fits on the configured nominal model as learn does: reproduce.identify off.
+    data = yaml.safe_load((REPO_ROOT / 'config' / 'wirebonder_ff.yaml').read_text())
+    data.setdefault('reproduce', {}).setdefault('ros__parameters', {})['identify'] = False
+    config = tmp_path / 'config.yaml'
+    config.write_text(yaml.safe_dump(data))
+    config = str(config)
     out = tmp_path / 'run'
     assert reproduce_main(['--config', config, '--output', str(out), '--offline',
                            '--quiet']) == 0
     results = json.loads((out / 'results.json').read_text())
     records = read_trial_records(out / 'trials_bag', mixed_tasks=True)
-    noilc = [r for r in records if r.meta['feedforward'] in ('none', 'ilc')]
+    # The default ilc.initial nominal: NOILC starts with the nominal linear feedforward.
+    ilc = [i for i, r in enumerate(records) if r.meta['feedforward'] == 'ilc']
+    assert ilc == list(range(ilc[0], ilc[-1] + 1))
+    assert records[ilc[0] - 1].meta['feedforward'] == 'linear'
+    noilc = records[ilc[0] - 1:ilc[-1] + 1]
+    excitation = [r for r in records if r.meta.get('excitation')]
     assert [r.rms_error for r in noilc] == results['noilc']['rms_error']
     bf = load_config(config)['ilc_learner']['ilc_bf.trials']
     flex = len(results['task_flexibility']['references'])
     ext = len(results['extrapolation']['references'])
-    # NOILC, the two fitted feedforwards, ILC-BF (linear and Wiener), extrapolation
-    assert len(records) == len(noilc) + 2 + 2 * flex * bf + 2 * ext
+    # identification, NOILC, the two fitted feedforwards, ILC-BF (linear and Wiener),
+    # extrapolation; the model study: extrapolation per model, ILC-BF per compared model
+    study = len(results['models']) * ext + \
+        len(results['model_choice']['ilc_bf_models']) * flex * bf
+    assert len(records) == len(excitation) + len(noilc) + 2 + 2 * flex * bf + 2 * ext + study
     fit = results['wiener_fit']
     assert read_learned_params(out / 'learned_params.yaml')[1] == {
         'feedforward.mode': 'wiener', 'feedforward.theta': fit['theta'],

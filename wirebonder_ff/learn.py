@@ -15,9 +15,12 @@ controller's feedback gains and servo rate (``SP_hat``), ``fit.grid_points`` and
 What is learned is chosen from the records' metadata (:func:`learn_from_records`,
 which dispatches on :func:`trial_kind`):
 
-- ``noilc`` trials (``feedforward`` none or ilc): the fit runs on one of them,
+- ``noilc`` trials (``feedforward`` none or ilc, and the first trial of a fresh
+  run with ``ilc.initial`` nominal: a ``linear`` trial directly followed by an
+  ``ilc`` one, :func:`trial_kinds`): the fit runs on one of them,
   chosen as the learner itself does (:func:`select_noilc_trial`): the last NOILC
-  run in the bag (it starts at the trial run with no feedforward), its last trial
+  run in the bag (it starts at its trial with no feedforward or the nominal linear
+  one), its last trial
   that is not aborted and has at most ``ilc.max_bad_fraction`` rejected, lost or
   late samples, or the best trial of that run when the last one is more than
   10 % worse than it.
@@ -46,8 +49,8 @@ from .core.reference import task_reference
 from .learned_params import controller_key, FILE_NAME, write_learned_params
 from .recording import BagError, read_trial_records
 
-__all__ = ['SUMMARY_NAME', 'LEARNING_STEPS', 'trial_kind', 'select_noilc_trial',
-           'fit_noilc', 'learn_from_records', 'learn_from_bag', 'main']
+__all__ = ['SUMMARY_NAME', 'LEARNING_STEPS', 'trial_kind', 'trial_kinds',
+           'select_noilc_trial', 'fit_noilc', 'learn_from_records', 'learn_from_bag', 'main']
 
 SUMMARY_NAME = 'learn_summary.json'
 #: Last NOILC trial worse than this times the best of its run: the best is fitted.
@@ -79,6 +82,31 @@ def trial_kind(meta):
     return 'feedforward'
 
 
+def trial_kinds(records):
+    """
+    Return the kind of every trial (:func:`trial_kind`), in the order they ran.
+
+    A fresh NOILC run with ``ilc.initial`` nominal starts with the nominal linear
+    feedforward: a ``linear`` trial directly followed by an ``ilc`` trial of the
+    same task is that run's first trial, ``noilc`` (``ilc`` trials come from
+    NOILC only; fitted feedforward and ILC-BF trials are linear, wiener or model).
+
+    Returns
+    -------
+    list of str
+        One kind per record.
+
+    """
+    kinds = [trial_kind(r.meta) for r in records]
+    for i in range(len(records) - 1):
+        this, after = records[i].meta, records[i + 1].meta
+        if kinds[i] == 'feedforward' and this.get('feedforward') == 'linear' and \
+                after.get('feedforward') == 'ilc' and \
+                after.get('task_id') == this.get('task_id'):
+            kinds[i] = 'noilc'
+    return kinds
+
+
 def _bad_fraction(record):
     meta = record.meta
     bad = meta.get('rejected', 0) + meta.get('lost', 0) + meta.get('late', 0)
@@ -92,7 +120,8 @@ def select_noilc_trial(records, max_bad_fraction=0.01):
     Parameters
     ----------
     records : list of TrialRecord
-        NOILC trials of one task, in the order they ran.
+        NOILC trials of one task, in the order they ran (:func:`trial_kinds`:
+        a run starts at its ``none`` or nominal ``linear`` trial).
     max_bad_fraction : float
         Trials with more rejected, lost or late samples are not used [-].
 
@@ -107,7 +136,8 @@ def select_noilc_trial(records, max_bad_fraction=0.01):
         If no trial of the last run can be used.
 
     """
-    starts = [i for i, r in enumerate(records) if r.meta.get('feedforward') == 'none']
+    starts = [i for i, r in enumerate(records)
+              if r.meta.get('feedforward') in ('none', 'linear')]
     run = records[starts[-1]:] if starts else list(records)
     usable = [r for r in run if not r.meta.get('aborted') and r.signals.shape[1] > 0
               and _bad_fraction(r) <= max_bad_fraction]
@@ -210,9 +240,9 @@ def learn_from_records(records, config, task_id=None):
 
     """
     by_kind = {}
-    for rec in records:
+    for rec, kind in zip(records, trial_kinds(records)):
         if task_id is None or rec.meta.get('task_id') == task_id:
-            by_kind.setdefault(trial_kind(rec.meta), []).append(rec)
+            by_kind.setdefault(kind, []).append(rec)
     summary = {'trials': {k: len(v) for k, v in by_kind.items()}, 'not_learned': []}
     learnable = [k for k in by_kind if k != 'feedforward']
     tasks = sorted({r.meta.get('task_id') for k in learnable for r in by_kind[k]})

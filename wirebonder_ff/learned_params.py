@@ -26,6 +26,7 @@ import tempfile
 import yaml
 
 from .core.config import check_value
+from .core.wiener import DEFAULT_BASES
 
 __all__ = ['FILE_NAME', 'controller_key', 'learned_params', 'write_learned_params',
            'read_learned_params', 'write_fit_params']
@@ -64,7 +65,8 @@ def learned_params(mode, theta, phi=None):
     mode : str
         ``wiener`` or ``linear``.
     theta : sequence of float
-        ``[theta1 A s/m, theta2 A s^2/m]``.
+        ``[theta1 A s/m, theta2 A s^2/m]``: one gain per basis of the paper's class
+        (``feedforward.bases`` velocity, acceleration), the class the file holds.
     phi : float, optional
         Saturation parameter [A]; required for ``wiener``, ignored for ``linear``.
 
@@ -83,6 +85,9 @@ def learned_params(mode, theta, phi=None):
         raise ValueError(f'a learned feedforward is wiener or linear, not {mode!r}')
     values = {'feedforward.mode': mode,
               'feedforward.theta': [float(v) for v in theta]}
+    if len(values['feedforward.theta']) != len(DEFAULT_BASES):
+        raise ValueError(f'feedforward.theta = {values["feedforward.theta"]} must have one '
+                         f'gain per basis of {", ".join(DEFAULT_BASES)}')
     if mode == 'wiener':
         if phi is None or not math.isfinite(float(phi)):
             raise ValueError(f'a wiener feedforward needs a finite phi, got {phi!r}')
