@@ -23,7 +23,8 @@ The task is the out-and-back moves of ``task.*`` (``task.kind`` moves) or, with
 of identification; their records have ``meta['excitation']`` true and a task id
 of their own, ``ref-`` and a hash of the samples). An ``ilc`` signal runs only on
 the task it was set for: ``feedforward.signal`` is tagged with the task id when
-it is set (a signal set again with the same content keeps its first tag), and a
+it is set (a request that sets back the signal it replaced together with the task
+then in effect, as after an excitation trial, gives it back its first tag), and a
 trial whose task id differs from the tag is refused.
 """
 
@@ -156,8 +157,9 @@ class ControllerNode(Node):
         _check(self.values)
         trial_inputs(self.values, 1.0 / self.values['servo_rate_hz'])
         self._signal = (None, None)  # (hash, task id) of the current feedforward.signal
-        self._replaced = (None, None)  # and of the one it replaced
-        self._tag_signal()
+        self._replaced = (None, None, None)  # the one it replaced, and the task then
+        self._task_now = self._task_id()  # the task in effect (before a request's changes)
+        self._tag_signal(self._task_now)
         ParameterGuard(self, 'controller', self.values, check=_check,
                        applied=self._on_applied)
         self.mode = self.values['mode']
@@ -223,26 +225,41 @@ class ControllerNode(Node):
         """Task id the current feedforward.signal was set for (None: no task)."""
         return self._signal[1]
 
-    def _tag_signal(self):
+    def _task_id(self):
+        """Return the task id of the current parameters (None: the task does not build)."""
+        try:
+            return _task(self.values, 1.0 / self.values['servo_rate_hz'])[0]
+        except ValueError:
+            return None
+
+    def _tag_signal(self, before):
         """
         Tag a newly set feedforward.signal with the current task.
 
-        A signal set back to the one it replaced (an excitation trial restoring
-        the previous feedforward) gets that one's tag back, not the current task's.
+        A signal set back to the one it replaced, with the task back to the one
+        in effect when it was replaced (an excitation trial restoring the previous
+        feedforward and task), gets that one's tag back. Any other signal, also the
+        same samples set again with another task (the out-and-back excitation
+        trials of identification share one signal), is tagged with the current
+        task (None while the task does not build: runs on no task).
+
+        Parameters
+        ----------
+        before : str or None
+            Task id in effect before the request that set the signal.
+
         """
         key = _signal_hash(self.values['feedforward.signal'])
-        if key == self._replaced[0]:
+        if key == self._replaced[0] and self._task_now == self._replaced[2]:
             tag = self._replaced[1]
         else:
-            try:
-                tag = _task(self.values, 1.0 / self.values['servo_rate_hz'])[0]
-            except ValueError:
-                tag = None  # set while the task did not build: runs on no task
-        self._replaced, self._signal = self._signal, (key, tag)
+            tag = self._task_now
+        self._replaced, self._signal = (*self._signal, before), (key, tag)
 
     def _on_applied(self, changed):
+        before, self._task_now = self._task_now, self._task_id()
         if 'feedforward.signal' in changed:
-            self._tag_signal()
+            self._tag_signal(before)
         if any(n.startswith(('feedback.', 'homing.')) or n in ('u_max', 'error_limit')
                for n in changed):
             self._config_dirty = True  # rebuilt at the next trial boundary

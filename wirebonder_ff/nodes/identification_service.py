@@ -58,6 +58,8 @@ def _plain(value):
 def _parameter(name, value):
     if isinstance(value, (list, tuple)) or hasattr(value, 'tolist'):
         return Parameter(name, Parameter.Type.DOUBLE_ARRAY, [float(v) for v in value])
+    if isinstance(value, int) and not isinstance(value, bool):  # model.delay_samples
+        return Parameter(name, Parameter.Type.INTEGER, value)
     return Parameter(name, Parameter.Type.DOUBLE, float(value))
 
 
