@@ -275,12 +275,33 @@ class NodeClient:
         bad = [(n, r.reason) for n, r in zip(values, results) if not r.successful]
         assert not bad, f'{node} refused {bad}'
 
-    def get_parameters(self, node, names, timeout=20.0):
-        """Return ``{name: value}`` from ``<node>/get_parameters`` (ros2 param get)."""
+    def get_parameters(self, node, names, timeout=20.0, resend=4.0):
+        """
+        Return ``{name: value}`` from ``<node>/get_parameters`` (ros2 param get).
+
+        The request is sent again every ``resend`` seconds until one is answered
+        (a read, safe to repeat): under discovery load rmw_fastrtps drops a
+        response whose client reader the server has not matched within 100 ms
+        ("failed to send response (timeout): client will not receive
+        response"), so the node answered but the first reply never arrives.
+        """
         from rcl_interfaces.srv import GetParameters
         from rclpy.parameter import parameter_value_to_python
-        resp = self.call(GetParameters, f'{node}/get_parameters',
-                         GetParameters.Request(names=list(names)), timeout)
+        service = f'{node}/get_parameters'
+        request = GetParameters.Request(names=list(names))
+        cli = self.wait_for_service(GetParameters, service)
+        futures = [cli.call_async(request)]
+        deadline = time.monotonic() + timeout
+        while not any(f.done() for f in futures):
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                break
+            if not self.spin_until(lambda: any(f.done() for f in futures), min(resend, left)):
+                futures.append(cli.call_async(request))
+        done = [f for f in futures if f.done()]
+        assert done, (f'{self.name(service)} did not answer within {timeout} s '
+                      f'({len(futures)} requests)\n{self.logs()}')
+        resp = done[0].result()
         assert len(resp.values) == len(names), f'{node} returned {resp.values}'
         return {n: _plain(parameter_value_to_python(v)) for n, v in zip(names, resp.values)}
 

@@ -71,7 +71,8 @@ def test_two_namespaces_run_side_by_side_without_crosstalk(tmp_path):
     # Same task, same reference; different plants (seed, noise), different records.
     assert np.array_equal(first_x.r, first_y.r)
     assert not np.allclose(first_x.y, first_y.y, rtol=0, atol=1e-12)
-    # y's NOILC trials did not reach x's learner: its records are x's own (ilc mode).
-    assert [r.meta['feedforward'] for r in x_records] == ['none', 'none', 'ilc']
+    # y's trials did not reach x's learner: its records are x's own (NOILC's first
+    # trial runs the nominal linear feedforward, ilc.initial nominal, then ilc mode).
+    assert [r.meta['feedforward'] for r in x_records] == ['none', 'linear', 'ilc']
     assert [r.meta['feedforward'] for r in y_records] == ['none', 'none']
     assert second_y.meta['trial_id'] == 2
