@@ -23,7 +23,7 @@ import sys
 import time
 
 import numpy as np
-from wirebonder_ff.core.identification import IdentificationError
+from wirebonder_ff.core.frf import IdentificationError
 from wirebonder_ff.core.learning import LearningError
 from wirebonder_ff.offline_driver import OfflineDriver
 from wirebonder_ff.plant_variants import config_for, variant, variant_names, VARIANTS

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 
 from wirebonder_ff.core.config import config_from_dict
+from wirebonder_ff.core.excitation import design_excitation
 from wirebonder_ff.core.feedback import DiscreteFeedback
-from wirebonder_ff.core.identification import (design_excitation, estimate_frf,
-                                               fit_nominal_model, IdentificationError,
-                                               identify)
+from wirebonder_ff.core.frf import estimate_frf, IdentificationError
+from wirebonder_ff.core.identification import fit_nominal_model, identify
 from wirebonder_ff.core.nominal import NominalModel
 from wirebonder_ff.core.plant import HammersteinPlant, PlantParameters
 from wirebonder_ff.core.sensitivity import ProcessSensitivity

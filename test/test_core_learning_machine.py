@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from wirebonder_ff.core.config import node_defaults
 from wirebonder_ff.core.feedforward import preview
-from wirebonder_ff.core.identification import IdentificationError
+from wirebonder_ff.core.frf import IdentificationError
 from wirebonder_ff.core.identify_run import (identification_from_state,
                                              identification_state, identify_settings,
                                              plan_excitations)

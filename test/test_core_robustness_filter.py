@@ -13,9 +13,10 @@ from fixtures import small_config, TWO_MOVES
 import numpy as np
 import pytest
 from wirebonder_ff.core.config import config_from_dict
+from wirebonder_ff.core.excitation import design_excitation
 from wirebonder_ff.core.feedback import DiscreteFeedback, pid_transfer_function
 from wirebonder_ff.core.feedforward import FeedforwardSpec
-from wirebonder_ff.core.identification import design_excitation, estimate_frf
+from wirebonder_ff.core.frf import estimate_frf
 from wirebonder_ff.core.noilc import NoilcSolver
 from wirebonder_ff.core.nominal import NominalModel
 from wirebonder_ff.core.plant import HammersteinPlant

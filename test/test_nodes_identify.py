@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 from ros_harness import launched, ros_context
 from wirebonder_ff.core.config import config_from_dict
+from wirebonder_ff.core.excitation import design_excitation
 from wirebonder_ff.core.feedforward import FeedforwardSpec
-from wirebonder_ff.core.identification import design_excitation
 from wirebonder_ff.core.simulated_backend import SimulationBackend
 import yaml
 

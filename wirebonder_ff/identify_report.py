@@ -23,7 +23,7 @@ from matplotlib.figure import Figure
 import numpy as np
 
 from .core.config import nominal_model_from
-from .core.identification import IdentificationError
+from .core.frf import IdentificationError
 from .core.learning import LearningError
 from .core.nominal import NominalModel
 from .truth import truth_frf

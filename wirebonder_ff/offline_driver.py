@@ -93,7 +93,7 @@ class OfflineDriver:
 
         Raises
         ------
-        wirebonder_ff.core.identification.IdentificationError
+        wirebonder_ff.core.frf.IdentificationError
             When the data do not support a fit (``err.frf``: the measured FRF).
 
         """

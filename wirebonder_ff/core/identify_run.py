@@ -38,9 +38,9 @@ import time
 import numpy as np
 
 from .config import node_defaults
-from .identification import (design_excitation, estimate_frf, fit_nominal_model,
-                             IdentificationError, IdentificationResult,
-                             predict_excitation_velocity)
+from .excitation import design_excitation, predict_excitation_velocity
+from .frf import estimate_frf, IdentificationError
+from .identification import fit_nominal_model, IdentificationResult
 from .robustness import design_robustness_filter
 from .sensitivity import ProcessSensitivity
 
@@ -95,7 +95,7 @@ def plan_excitations(settings, sample_time, start=0.0, u_max=None):
 
     Returns
     -------
-    list of wirebonder_ff.core.identification.Excitation
+    list of wirebonder_ff.core.excitation.Excitation
         The move out (``+velocity``) and back, same multisine.
 
     """

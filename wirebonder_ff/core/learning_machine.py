@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 from .feedforward import FeedforwardSpec
-from .identification import IdentificationError
+from .frf import IdentificationError
 from .identify_run import robustness_filter_for, run_identification
 
 __all__ = ['LearningError', 'MachineSteps', 'identification_reply']
@@ -150,7 +150,7 @@ class MachineSteps:
         ------
         LearningError
             When the backend cannot run excitation trials.
-        wirebonder_ff.core.identification.IdentificationError
+        wirebonder_ff.core.frf.IdentificationError
             When the data do not support a fit (the message says why).
 
         """

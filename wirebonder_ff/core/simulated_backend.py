@@ -59,7 +59,7 @@ class SimulationBackend:
         ----------
         reference, feedforward : numpy.ndarray
             r [m] and f [A], shape ``(N,)``, finite (e.g. from
-            :func:`~wirebonder_ff.core.identification.design_excitation`).
+            :func:`~wirebonder_ff.core.excitation.design_excitation`).
 
         Returns
         -------

@@ -17,7 +17,7 @@ import math
 
 from rclpy.parameter import Parameter
 
-from ..core.identification import IdentificationError
+from ..core.frf import IdentificationError
 from ..core.learning import LearningError
 
 __all__ = ['identify_call', 'robustness_summary']
@@ -124,7 +124,7 @@ def identify_call(node):
     ------
     LearningError
         The learner cannot identify, the data do not support a fit (the reason of
-        :class:`~wirebonder_ff.core.identification.IdentificationError`), or the
+        :class:`~wirebonder_ff.core.frf.IdentificationError`), or the
         parameters were refused. The learner keeps its previous model.
 
     """
