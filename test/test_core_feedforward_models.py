@@ -9,10 +9,11 @@ import pytest
 from scipy.signal import cont2discrete
 
 from wirebonder_ff.core.config import config_from_dict
-from wirebonder_ff.core.feedforward_models import (CANDIDATES, choose_model, DEFAULT_CANDIDATES,
-                                                   fit_model, model_feedforward, ModelFit,
-                                                   ModelSpec, move_windows, parse_candidate)
+from wirebonder_ff.core.feedforward_models import (CANDIDATES, DEFAULT_CANDIDATES, fit_model,
+                                                   model_feedforward, ModelFit, ModelSpec,
+                                                   parse_candidate)
 from wirebonder_ff.core.ilc_bf import BasisIlc, run_ilc_bf
+from wirebonder_ff.core.model_choice import choose_model, move_windows
 from wirebonder_ff.core.nonlinearity import (Algebraic, Atanh, Identity, make_nonlinearity,
                                              Monotone, MONOTONE_LIMIT)
 from wirebonder_ff.core.plant import PlantParameters

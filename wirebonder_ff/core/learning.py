@@ -28,11 +28,12 @@ import numpy as np
 from .config import nominal_model_from
 from .correction import bad_fraction, corrected_error
 from .feedforward import FeedforwardSpec, preview
-from .feedforward_models import choose_model, DEFAULT_CANDIDATES
+from .feedforward_models import DEFAULT_CANDIDATES
 from .identify_run import (identification_from_state, identification_state,
                            identify_settings as _identify_settings)
 from .ilc_bf import IlcBfResult, run_ilc_bf
 from .learning_machine import LearningError, MachineSteps
+from .model_choice import choose_model
 from .model_specs import model_spec, restore_models
 from .noilc import NoilcSolver
 from .nominal import NominalModel

@@ -5,12 +5,13 @@ Fitted feedforward models as controller feedforward, and back from a state file.
 into the :class:`~wirebonder_ff.core.feedforward.FeedforwardSpec` the controller
 runs, :func:`controller_parameters` into the ``feedforward.*`` parameters of one
 atomic set, :func:`restore_models` rebuilds a
-:class:`~wirebonder_ff.core.feedforward_models.ModelChoice` from
+:class:`~wirebonder_ff.core.model_choice.ModelChoice` from
 ``ModelChoice.as_results()`` (the learner state file, results.json).
 """
 
 from .feedforward import FeedforwardSpec
-from .feedforward_models import ModelChoice, ModelFit
+from .feedforward_models import ModelFit
+from .model_choice import ModelChoice
 
 __all__ = ['model_spec', 'controller_parameters', 'restore_models']
 
