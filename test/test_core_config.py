@@ -5,9 +5,9 @@ from pathlib import Path
 
 import pytest
 
-from wirebonder_ff.core.config import (check_value, config_from_dict, load_config,
-                                       node_defaults, PARAMETERS)
+from wirebonder_ff.core.config import config_from_dict, load_config
 from wirebonder_ff.core.feedback import design_pid
+from wirebonder_ff.core.parameter_table import check_value, node_defaults, PARAMETERS
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_YAML = ROOT / 'config' / 'wirebonder_ff.yaml'

@@ -9,11 +9,12 @@ state-file round trip and an old file without them still loads.
 
 import numpy as np
 import pytest
-from wirebonder_ff.core.config import check_value, gains_from, node_defaults, task_from
+from wirebonder_ff.core.config import gains_from, task_from
 from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec, preview
 from wirebonder_ff.core.feedforward_models import model_feedforward
 from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.model_specs import controller_parameters, model_spec
+from wirebonder_ff.core.parameter_table import check_value, node_defaults
 from wirebonder_ff.core.persistence import load_state, save_state
 from wirebonder_ff.core.reference import task_reference
 from wirebonder_ff.core.wiener import feedforward_basis, wiener_feedforward

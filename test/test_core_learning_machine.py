@@ -13,13 +13,13 @@ import math
 from fixtures import small_config
 import numpy as np
 import pytest
-from wirebonder_ff.core.config import node_defaults
 from wirebonder_ff.core.feedforward import preview
 from wirebonder_ff.core.frf import IdentificationError
 from wirebonder_ff.core.identify_run import (identification_from_state,
                                              identification_state, identify_settings,
                                              plan_excitations)
 from wirebonder_ff.core.learning import FeedforwardLearner, LearningError
+from wirebonder_ff.core.parameter_table import node_defaults
 from wirebonder_ff.core.simulated_backend import SimulationBackend
 from wirebonder_ff.core.wiener import feedforward_basis
 from wirebonder_ff.offline_driver import OfflineDriver

@@ -14,7 +14,7 @@ from pathlib import Path
 import re
 
 import pytest
-from wirebonder_ff.core.config import PARAMETERS
+from wirebonder_ff.core.parameter_table import PARAMETERS
 import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -142,7 +142,7 @@ def test_every_parameter_is_in_the_contracts(node):
     missing = [n for n in names if n not in rows]
     assert not missing, f'docs/contracts.md, {node}: parameters missing: {missing}'
     extra = sorted(set(rows) - set(names))
-    assert not extra, f'docs/contracts.md, {node}: not in core/config.py: {extra}'
+    assert not extra, f'docs/contracts.md, {node}: not in core/parameter_table.py: {extra}'
     for spec in PARAMETERS[node]:
         cells = rows[spec.name]
         assert len(cells) == 7, f'{node} {spec.name}: expected 7 columns, got {cells}'

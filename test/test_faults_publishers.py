@@ -22,8 +22,8 @@ from node_client import config_dict, node_set, write_config
 import pytest
 from ros_harness import ros_context, spin_until
 from sensor_msgs.msg import JointState
-from wirebonder_ff.core.config import node_defaults
 from wirebonder_ff.core.feedback import design_pid
+from wirebonder_ff.core.parameter_table import node_defaults
 from wirebonder_ff.nodes.messages import ns_to_stamp, servo_qos
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]

@@ -10,7 +10,7 @@ from node_client import config_dict, node_set, write_config
 import pytest
 from ros_harness import ros_context
 from std_msgs.msg import String
-from wirebonder_ff.core.config import node_defaults
+from wirebonder_ff.core.parameter_table import node_defaults
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

@@ -12,7 +12,7 @@ from node_client import node_set, SHORT_TASK, write_config
 import numpy as np
 import pytest
 from ros_harness import ros_context
-from wirebonder_ff.core.config import node_defaults
+from wirebonder_ff.core.parameter_table import node_defaults
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

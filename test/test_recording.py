@@ -14,9 +14,10 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
-from wirebonder_ff.core.config import load_config, node_defaults
+from wirebonder_ff.core.config import load_config
 from wirebonder_ff.core.feedforward import FeedforwardSpec
 from wirebonder_ff.core.learning import FeedforwardLearner
+from wirebonder_ff.core.parameter_table import node_defaults
 from wirebonder_ff.core.simulated_backend import SimulationBackend
 from wirebonder_ff.core.trials import TrialRecord
 from wirebonder_ff.learn import learn_from_bag, main as learn_main, select_noilc_trial

@@ -25,7 +25,7 @@ import tempfile
 
 import yaml
 
-from .core.config import check_value
+from .core.parameter_table import check_value
 
 __all__ = ['FILE_NAME', 'controller_key', 'learned_params', 'write_learned_params',
            'read_learned_params', 'write_fit_params']

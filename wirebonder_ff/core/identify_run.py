@@ -37,10 +37,10 @@ import time
 
 import numpy as np
 
-from .config import node_defaults
 from .excitation import design_excitation, predict_excitation_velocity
 from .frf import estimate_frf, IdentificationError
 from .identification import fit_nominal_model, IdentificationResult
+from .parameter_table import node_defaults
 from .robustness import design_robustness_filter
 from .sensitivity import ProcessSensitivity
 

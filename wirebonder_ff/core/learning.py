@@ -44,7 +44,7 @@ from .wiener import DEFAULT_BASES, fit_linear, fit_wiener, WienerFit
 
 __all__ = ['LearningError', 'FeedforwardLearner']
 
-# Constructor argument -> ilc_learner parameter (wirebonder_ff.core.config.PARAMETERS).
+# Constructor argument -> ilc_learner parameter (wirebonder_ff.core.parameter_table.PARAMETERS).
 _PARAMETERS = {'wf_relative': 'ilc.wf_relative', 'we': 'ilc.we',
                'grid_points': 'fit.grid_points', 'ilc_bf_w_relative': 'ilc_bf.w_relative',
                'max_bad_fraction': 'ilc.max_bad_fraction',

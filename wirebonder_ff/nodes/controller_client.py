@@ -23,9 +23,10 @@ import yaml
 
 from .messages import record_from_message, record_qos
 from .parameters import parameter_message, parameter_value
-from ..core.config import gains_from, node_defaults, task_from
+from ..core.config import gains_from, task_from
 from ..core.learning import LearningError
 from ..core.model_specs import controller_parameters
+from ..core.parameter_table import node_defaults
 
 __all__ = ['call_service', 'ControllerUnavailable', 'ControllerBackend']
 

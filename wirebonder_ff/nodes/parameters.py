@@ -1,7 +1,7 @@
 """
 Node parameters: declared from the core table, validated per request, as messages.
 
-Parameters are declared from :data:`wirebonder_ff.core.config.PARAMETERS` with
+Parameters are declared from :data:`wirebonder_ff.core.parameter_table.PARAMETERS` with
 descriptors (description and range) and validated in one on-set callback per
 node that refuses a whole request, with a reason naming the parameter, the value
 and the allowed range, before anything is applied. :func:`parameter_message`
@@ -17,7 +17,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 ParameterType, SetParametersResult)
 from rclpy.parameter import Parameter, parameter_value_to_python
 
-from ..core.config import check_value, PARAMETERS
+from ..core.parameter_table import check_value, PARAMETERS
 
 __all__ = ['declare_from_table', 'parameter_values', 'ParameterGuard', 'check_overrides',
            'parameter_message', 'parameter_value']

@@ -49,8 +49,9 @@ from sensor_msgs.msg import JointState
 from .executors import realtime_scheduling, run_node, take_with_info
 from .messages import ns_to_stamp, publish_status, servo_qos, stamp_to_ns
 from .parameters import check_overrides, declare_from_table, ParameterGuard
-from ..core.config import check_loop_delay, Config, node_defaults
+from ..core.config import check_loop_delay, Config
 from ..core.loop_statistics import LoopStatistics
+from ..core.parameter_table import node_defaults
 from ..core.plant import HammersteinPlant
 from ..core.trials import CommandDelay
 from ..processes import PLANT_SIMULATOR
