@@ -9,6 +9,7 @@ state-file round trip and an old file without them still loads.
 
 import numpy as np
 import pytest
+from wirebonder_ff.core.bases import feedforward_basis
 from wirebonder_ff.core.config import gains_from, task_from
 from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec, preview
 from wirebonder_ff.core.feedforward_models import model_feedforward
@@ -17,7 +18,7 @@ from wirebonder_ff.core.model_specs import controller_parameters, model_spec
 from wirebonder_ff.core.parameter_table import check_value, node_defaults
 from wirebonder_ff.core.persistence import load_state, save_state
 from wirebonder_ff.core.reference import task_reference
-from wirebonder_ff.core.wiener import feedforward_basis, wiener_feedforward
+from wirebonder_ff.core.wiener import wiener_feedforward
 from wirebonder_ff.nodes.controller import _check, trial_inputs
 
 TS = 5e-4

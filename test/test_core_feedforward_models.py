@@ -8,6 +8,8 @@ from numpy.testing import assert_allclose
 import pytest
 from scipy.signal import cont2discrete
 
+from wirebonder_ff.core.bases import (_JERK_TAPS, _SNAP_TAPS, feedforward_basis,
+                                      feedforward_operator)
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedforward_models import (CANDIDATES, DEFAULT_CANDIDATES, fit_model,
                                                    model_feedforward, ModelFit, ModelSpec,
@@ -20,8 +22,7 @@ from wirebonder_ff.core.plant import PlantParameters
 from wirebonder_ff.core.reference import (quintic_duration, quintic_profile, task_reference,
                                           TaskSpec)
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
-from wirebonder_ff.core.wiener import (_JERK_TAPS, _SNAP_TAPS, DOMAIN_MARGIN, feedforward_basis,
-                                       feedforward_operator, fit_wiener, wiener_nonlinearity)
+from wirebonder_ff.core.wiener import DOMAIN_MARGIN, fit_wiener, wiener_nonlinearity
 from wirebonder_ff.oracles import lifted_sp
 
 TS = 5e-4

@@ -8,6 +8,7 @@ from fixtures import small_config
 import numpy as np
 from numpy.testing import assert_allclose
 import pytest
+from wirebonder_ff.core.bases import feedforward_basis
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback
 from wirebonder_ff.core.feedforward import FeedforwardSpec
@@ -19,7 +20,7 @@ from wirebonder_ff.core.sensitivity import ProcessSensitivity
 from wirebonder_ff.core.servo import ServoController
 from wirebonder_ff.core.simulated_backend import SimulationBackend
 from wirebonder_ff.core.trials import ClosedLoop
-from wirebonder_ff.core.wiener import feedforward_basis, WienerFit
+from wirebonder_ff.core.wiener import WienerFit
 from wirebonder_ff.oracles import lifted_sp
 
 CONFIG = config_from_dict({})

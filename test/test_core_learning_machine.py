@@ -13,6 +13,7 @@ import math
 from fixtures import small_config
 import numpy as np
 import pytest
+from wirebonder_ff.core.bases import feedforward_basis
 from wirebonder_ff.core.feedforward import preview
 from wirebonder_ff.core.frf import IdentificationError
 from wirebonder_ff.core.identify_run import (identification_from_state,
@@ -21,7 +22,6 @@ from wirebonder_ff.core.identify_run import (identification_from_state,
 from wirebonder_ff.core.learning import FeedforwardLearner, LearningError
 from wirebonder_ff.core.parameter_table import node_defaults
 from wirebonder_ff.core.simulated_backend import SimulationBackend
-from wirebonder_ff.core.wiener import feedforward_basis
 from wirebonder_ff.offline_driver import OfflineDriver
 from wirebonder_ff.plant_variants import config_for
 

@@ -7,6 +7,7 @@ import numpy as np
 from numpy.testing import assert_allclose
 import pytest
 
+from wirebonder_ff.core.bases import feedforward_basis, feedforward_operator
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback
 from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec
@@ -15,7 +16,6 @@ from wirebonder_ff.core.reference import task_reference, TaskSpec
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
 from wirebonder_ff.core.servo import ServoController
 from wirebonder_ff.core.trials import ClosedLoop, run_trial, TrialRecord
-from wirebonder_ff.core.wiener import feedforward_basis, feedforward_operator
 
 CONFIG = config_from_dict({})
 TS = CONFIG.plant.sample_time

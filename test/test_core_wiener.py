@@ -8,14 +8,14 @@ from numpy.testing import assert_allclose
 import pytest
 from scipy.signal import dlsim
 
+from wirebonder_ff.core.bases import _ACCEL_TAPS, feedforward_basis, feedforward_operator
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.plant import discrete_model, PlantParameters
 from wirebonder_ff.core.reference import task_reference, TaskSpec
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
-from wirebonder_ff.core.wiener import (_ACCEL_TAPS, _Problem, control_relevant_cost,
-                                       cost_landscape, DOMAIN_MARGIN, feedforward_basis,
-                                       feedforward_operator, fit_linear, fit_wiener,
-                                       wiener_feedforward, wiener_nonlinearity, WienerFit)
+from wirebonder_ff.core.wiener import (_Problem, control_relevant_cost, cost_landscape,
+                                       DOMAIN_MARGIN, fit_linear, fit_wiener, wiener_feedforward,
+                                       wiener_nonlinearity, WienerFit)
 from wirebonder_ff.oracles import lifted_sp
 
 TS = 5e-4

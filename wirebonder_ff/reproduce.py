@@ -78,10 +78,11 @@ import time
 import numpy as np
 
 from . import __version__
+from .core.bases import feedforward_basis
 from .core.config import load_config
 from .core.feedforward import FeedforwardSpec
 from .core.sensitivity import ProcessSensitivity
-from .core.wiener import cost_landscape, feedforward_basis
+from .core.wiener import cost_landscape
 from .figures import make_figures
 from .identify_report import (bode_signals, identification_step, identified_model,
                               write_bode)

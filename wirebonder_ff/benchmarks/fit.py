@@ -51,8 +51,9 @@ def fit_data(config, samples, seed=1, noise_std=0.02, noise_cutoff_hz=200.0):
         ``theta`` and ``phi`` of the truth.
 
     """
+    from ..core.bases import feedforward_basis
     from ..core.reference import task_reference
-    from ..core.wiener import feedforward_basis, wiener_feedforward
+    from ..core.wiener import wiener_feedforward
 
     samples = int(samples)
     plant = config.plant

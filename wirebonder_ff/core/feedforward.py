@@ -16,9 +16,10 @@ import math
 
 import numpy as np
 
+from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
+                    validate_bases)
 from .nonlinearity import make_nonlinearity
-from .wiener import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
-                     validate_bases, wiener_feedforward)
+from .wiener import wiener_feedforward
 
 __all__ = ['FEEDFORWARD_MODES', 'FEEDFORWARD_NONLINEARITIES', 'FeedforwardSpec',
            'check_feedforward_fields', 'preview', 'compute_feedforward']
@@ -90,7 +91,7 @@ class FeedforwardSpec:
     signal : tuple of float
         The learned f [A] for ``ilc``, one value per trial sample.
     bases : tuple of str
-        Basis names (:data:`~wirebonder_ff.core.wiener.BASES`).
+        Basis names (:data:`~wirebonder_ff.core.bases.BASES`).
     nonlinearity : str
         h of mode ``wiener``: ``atanh`` | ``algebraic`` | ``monotone``.
     knots, log_slopes : tuple of float

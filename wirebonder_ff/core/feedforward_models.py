@@ -26,9 +26,10 @@ import time
 import numpy as np
 from scipy.optimize import least_squares
 
+from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
+                    validate_bases)
 from .nonlinearity import make_nonlinearity, Monotone, NONLINEARITIES
-from .wiener import (_validate_fit_data, COULOMB_VELOCITY, DEFAULT_BASES, DOMAIN_MARGIN,
-                     feedforward_basis, feedforward_operator, validate_bases)
+from .wiener import _validate_fit_data, DOMAIN_MARGIN
 
 __all__ = ['ModelSpec', 'CANDIDATES', 'DEFAULT_CANDIDATES', 'parse_candidate', 'ModelFit',
            'fit_model', 'model_feedforward']
@@ -44,7 +45,7 @@ class ModelSpec:
     name : str
         Key in results.json ``models``.
     bases : tuple of str
-        Basis names, see :data:`~wirebonder_ff.core.wiener.BASES`.
+        Basis names, see :data:`~wirebonder_ff.core.bases.BASES`.
     nonlinearity : str
         One of :data:`~wirebonder_ff.core.nonlinearity.NONLINEARITIES`.
     coulomb_velocity : float

@@ -13,7 +13,7 @@ acts on the virtual input ``x = Psi theta`` (the input of h), where the
 compensated plant ``P g(h(x))`` is close to linear, so the same linear model
 serves both cases. The same holds for any fixed nonlinearity of
 :mod:`wirebonder_ff.core.nonlinearity` (atanh, algebraic, monotone) and any
-basis selection of :func:`~wirebonder_ff.core.wiener.feedforward_basis`: the
+basis selection of :func:`~wirebonder_ff.core.bases.feedforward_basis`: the
 runner applies ``h`` (e.g. with
 :func:`~wirebonder_ff.core.feedforward_models.model_feedforward`), the update
 only needs ``SP_hat Psi``.
@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from .wiener import COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis
+from .bases import COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis
 
 __all__ = ['BasisIlc', 'IlcBfResult', 'run_ilc_bf']
 

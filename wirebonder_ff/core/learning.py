@@ -25,6 +25,7 @@ import math
 
 import numpy as np
 
+from .bases import DEFAULT_BASES
 from .config import nominal_model_from
 from .correction import bad_fraction, corrected_error
 from .feedforward import FeedforwardSpec, preview
@@ -40,7 +41,7 @@ from .nominal import NominalModel
 from .sensitivity import ProcessSensitivity
 from .state_context import learning_context
 from .trials import TrialRecord
-from .wiener import DEFAULT_BASES, fit_linear, fit_wiener, WienerFit
+from .wiener import fit_linear, fit_wiener, WienerFit
 
 __all__ = ['LearningError', 'FeedforwardLearner']
 

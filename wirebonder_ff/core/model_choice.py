@@ -14,8 +14,9 @@ import math
 
 import numpy as np
 
+from .bases import feedforward_basis
 from .feedforward_models import _peak_of, DEFAULT_CANDIDATES, fit_model, parse_candidate
-from .wiener import _validate_fit_data, DOMAIN_MARGIN, feedforward_basis
+from .wiener import _validate_fit_data, DOMAIN_MARGIN
 
 __all__ = ['TIE_TOLERANCE', 'move_windows', 'ModelChoice', 'choose_model']
 

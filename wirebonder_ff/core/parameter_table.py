@@ -13,10 +13,10 @@ one node's defaults.
 from dataclasses import dataclass
 import math
 
+from .bases import BASES, COULOMB_VELOCITY
 from .feedforward import FEEDFORWARD_MODES, FEEDFORWARD_NONLINEARITIES
 from .feedforward_models import DEFAULT_CANDIDATES, parse_candidate
 from .saturation import SATURATION_SHAPES
-from .wiener import BASES, COULOMB_VELOCITY
 
 __all__ = ['ParameterSpec', 'PARAMETERS', 'check_value', 'node_defaults']
 

@@ -43,12 +43,12 @@ from .executors import realtime_scheduling, run_node, take
 from .messages import (publish_status, record_message, record_qos, servo_qos, stamp_to_ns,
                        yaml_reply)
 from .parameters import check_overrides, declare_from_table, ParameterGuard
+from ..core.bases import DEFAULT_BASES
 from ..core.config import feedforward_from, gains_from, servo_from, task_from
 from ..core.feedforward import check_feedforward_fields, compute_feedforward
 from ..core.loop_statistics import LoopStatistics
 from ..core.reference import task_reference
 from ..core.servo_sources import discontinuous, SourceGuard
-from ..core.wiener import DEFAULT_BASES
 from ..processes import CONTROLLER
 
 __all__ = ['ControllerNode', 'trial_inputs', 'reference_task_id', 'main']
