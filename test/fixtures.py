@@ -12,7 +12,8 @@ import numpy as np
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback
 from wirebonder_ff.core.learning import FeedforwardLearner
-from wirebonder_ff.core.plant import HammersteinPlant, PlantParameters
+from wirebonder_ff.core.plant import HammersteinPlant
+from wirebonder_ff.core.plant_parameters import PlantParameters
 from wirebonder_ff.core.servo import ServoController
 from wirebonder_ff.core.simulated_backend import SimulationBackend
 from wirebonder_ff.core.trials import CommandDelay, run_trial

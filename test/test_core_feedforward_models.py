@@ -18,7 +18,7 @@ from wirebonder_ff.core.ilc_bf import BasisIlc, run_ilc_bf
 from wirebonder_ff.core.model_choice import choose_model, move_windows
 from wirebonder_ff.core.nonlinearity import (Algebraic, Atanh, Identity, make_nonlinearity,
                                              Monotone, MONOTONE_LIMIT)
-from wirebonder_ff.core.plant import PlantParameters
+from wirebonder_ff.core.plant_parameters import PlantParameters
 from wirebonder_ff.core.reference import (quintic_duration, quintic_profile, task_reference,
                                           TaskSpec)
 from wirebonder_ff.core.sensitivity import ProcessSensitivity

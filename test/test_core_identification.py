@@ -20,7 +20,8 @@ from wirebonder_ff.core.feedback import DiscreteFeedback
 from wirebonder_ff.core.frf import estimate_frf, IdentificationError
 from wirebonder_ff.core.identification import fit_nominal_model, identify
 from wirebonder_ff.core.nominal import NominalModel
-from wirebonder_ff.core.plant import HammersteinPlant, PlantParameters
+from wirebonder_ff.core.plant import HammersteinPlant
+from wirebonder_ff.core.plant_parameters import PlantParameters
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
 from wirebonder_ff.core.servo import ServoController
 from wirebonder_ff.core.trials import run_trial

@@ -10,7 +10,8 @@ from scipy.linalg import expm
 from scipy.signal import dlsim
 
 from wirebonder_ff.core.plant import (continuous_model, discrete_model, HammersteinPlant,
-                                      inverse_saturation, PlantParameters, saturation)
+                                      inverse_saturation, saturation)
+from wirebonder_ff.core.plant_parameters import PlantParameters
 
 LINEAR = PlantParameters(i_max=math.inf, noise_std=0.0, encoder_resolution=0.0)
 

@@ -13,7 +13,8 @@ from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.feedback import DiscreteFeedback
 from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec
 from wirebonder_ff.core.plant import (continuous_model, discrete_model, HammersteinPlant,
-                                      linear_part, PlantParameters)
+                                      linear_part)
+from wirebonder_ff.core.plant_parameters import PlantParameters
 from wirebonder_ff.core.reference import task_reference
 from wirebonder_ff.core.saturation import Saturation
 from wirebonder_ff.core.servo import ServoController

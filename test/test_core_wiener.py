@@ -10,7 +10,8 @@ from scipy.signal import dlsim
 
 from wirebonder_ff.core.bases import _ACCEL_TAPS, feedforward_basis, feedforward_operator
 from wirebonder_ff.core.config import config_from_dict
-from wirebonder_ff.core.plant import discrete_model, PlantParameters
+from wirebonder_ff.core.plant import discrete_model
+from wirebonder_ff.core.plant_parameters import PlantParameters
 from wirebonder_ff.core.reference import task_reference, TaskSpec
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
 from wirebonder_ff.core.wiener import (_Problem, control_relevant_cost, cost_landscape,

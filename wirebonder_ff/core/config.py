@@ -21,7 +21,7 @@ from .feedback import DiscreteFeedback, PidGains
 from .feedforward import FeedforwardSpec
 from .nominal import NominalModel
 from .parameter_table import check_value, node_defaults, PARAMETERS
-from .plant import PlantParameters
+from .plant_parameters import PlantParameters
 from .reference import TaskSpec
 from .servo import HomingSpec, ServoController
 
@@ -169,7 +169,7 @@ def rigid_model_from(values, servo_rate_hz=None):
 
     Returns
     -------
-    wirebonder_ff.core.plant.PlantParameters
+    wirebonder_ff.core.plant_parameters.PlantParameters
         Rigid body, no saturation, no noise (the flexible modes are left out).
 
     """

@@ -5,7 +5,7 @@ The learner's nominal linear model: rigid body times flexible-mode factors.
 from the force-producing current [A] to the encoder position [m]: the form of
 :func:`wirebonder_ff.core.plant.continuous_model` (encoder = motor position
 through the mode), with any number of modes in series. With no modes it is the
-rigid-body model of :class:`~wirebonder_ff.core.plant.PlantParameters`; with one
+rigid-body model of :class:`~wirebonder_ff.core.plant_parameters.PlantParameters`; with one
 it equals the plant's flexible model exactly. ZOH-discretised at the servo rate
 like the plant.
 """
@@ -82,11 +82,11 @@ class NominalModel:
     @classmethod
     def from_plant_parameters(cls, params):
         """
-        Take the linear part of :class:`~wirebonder_ff.core.plant.PlantParameters`.
+        Take the linear part of :class:`~wirebonder_ff.core.plant_parameters.PlantParameters`.
 
         Parameters
         ----------
-        params : wirebonder_ff.core.plant.PlantParameters
+        params : wirebonder_ff.core.plant_parameters.PlantParameters
             Its flexible mode (if ``flex_frequency_hz > 0``) becomes the only mode.
 
         Returns

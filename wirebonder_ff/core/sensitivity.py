@@ -212,7 +212,7 @@ class ProcessSensitivity(StateSpaceFilter):
 
         Parameters
         ----------
-        plant_params : wirebonder_ff.core.plant.PlantParameters
+        plant_params : wirebonder_ff.core.plant_parameters.PlantParameters
             Nominal model (mass, motor constant, damping, servo rate, flex mode).
         gains : wirebonder_ff.core.feedback.PidGains
             Feedback gains.
