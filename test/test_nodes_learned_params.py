@@ -12,10 +12,10 @@ from node_client import config_dict, node_set, write_config
 import numpy as np
 import pytest
 from ros_harness import ros_context
+from wirebonder_ff.bag_reader import read_trial_records
 from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec
 from wirebonder_ff.learned_params import (controller_key, read_learned_params,
                                           write_learned_params)
-from wirebonder_ff.recording import read_trial_records
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import get_typestore, Stores
+from wirebonder_ff.bag_reader import read_servo_streams, read_trial_records
 from wirebonder_ff.core.config import load_config
 from wirebonder_ff.core.feedforward import FeedforwardSpec
 from wirebonder_ff.core.learning import FeedforwardLearner
@@ -23,8 +24,7 @@ from wirebonder_ff.core.trials import TrialRecord
 from wirebonder_ff.learn import learn_from_bag, main as learn_main, select_noilc_trial
 from wirebonder_ff.learned_params import (controller_key, read_learned_params,
                                           write_learned_params)
-from wirebonder_ff.recording import (BagError, read_servo_streams, read_trial_records,
-                                     recorded, TrialBagWriter)
+from wirebonder_ff.recording import BagError, recorded, TrialBagWriter
 import yaml
 
 TASK = {'task.distances': [0.01], 'task.accelerations': [50.0], 'task.dwell': 0.01,

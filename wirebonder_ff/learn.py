@@ -40,11 +40,12 @@ import time
 
 import numpy as np
 
+from .bag_reader import read_trial_records
 from .core.config import load_config
 from .core.learning import FeedforwardLearner, LearningError
 from .core.reference import task_reference
 from .learned_params import controller_key, FILE_NAME, write_learned_params
-from .recording import BagError, read_trial_records
+from .recording import BagError
 
 __all__ = ['SUMMARY_NAME', 'LEARNING_STEPS', 'trial_kind', 'select_noilc_trial',
            'fit_noilc', 'learn_from_records', 'learn_from_bag', 'main']
