@@ -28,20 +28,19 @@ import numpy as np
 from .bases import DEFAULT_BASES
 from .config import nominal_model_from
 from .correction import bad_fraction, corrected_error
-from .feedforward import FeedforwardSpec, preview
+from .feedforward import FeedforwardSpec
 from .feedforward_models import DEFAULT_CANDIDATES
 from .identify_run import (identification_from_state, identification_state,
                            identify_settings as _identify_settings)
-from .ilc_bf import IlcBfResult, run_ilc_bf
+from .ilc_bf import IlcBfResult
+from .learning_fit import _loop_delay, FitSteps
 from .learning_machine import LearningError, MachineSteps
-from .model_choice import choose_model
-from .model_specs import model_spec, restore_models
+from .model_specs import restore_models
 from .noilc import NoilcSolver
 from .nominal import NominalModel
 from .sensitivity import ProcessSensitivity
 from .state_context import learning_context
-from .trials import TrialRecord
-from .wiener import fit_linear, fit_wiener, WienerFit
+from .wiener import WienerFit
 
 __all__ = ['LearningError', 'FeedforwardLearner']
 
@@ -78,7 +77,7 @@ class _NoilcRun:
             self.progress(j, rec)
 
 
-class FeedforwardLearner(MachineSteps):
+class FeedforwardLearner(MachineSteps, FitSteps):
     """
     NOILC, the control-relevant Wiener fit and ILC-BF, with their state.
 
@@ -440,170 +439,3 @@ class FeedforwardLearner(MachineSteps):
                                 f'{rec.meta.get("abort_reason", "error limit")}')
         if not np.all(np.isfinite(rec.signals)):
             raise LearningError('the trial record has non-finite values')
-
-    def fit(self, backend_sample_time, gains, delay_samples=None):
-        """
-        Control-relevant fit on the last NOILC result (and the linear fit).
-
-        ``delay_samples``: the loop delay d of the backend (its ``delay_samples``);
-        None: that of the backend of the last :meth:`run_ilc` (0 before any).
-
-        Returns
-        -------
-        WienerFit
-            The Wiener fit; the linear one is in ``self.linear``.
-
-        """
-        if self.feedforward is None:
-            raise LearningError('no NOILC result to fit: call run_ilc first')
-        if delay_samples is None:
-            delay_samples = self.delay_samples
-        sp = self.process_sensitivity(backend_sample_time, gains, delay_samples)
-        self._learning_under(backend_sample_time, gains)
-        r = preview(self.reference, delay_samples)  # the servo's F(theta) acts on it
-        self.linear = fit_linear(sp, self.feedforward, r)
-        self.wiener = fit_wiener(sp, self.feedforward, r, grid_points=self.grid_points)
-        self.models, self.models_skipped = None, ''
-        try:
-            self.models = choose_model(sp, self.feedforward, r, self.candidates)
-        except ValueError as err:  # e.g. a one-move task: nothing to cross-validate on
-            if 'cross-validation' not in str(err):
-                raise
-            self.models_skipped = f"no model choice: {err}; the paper's fit is applied"
-            self.events.append(self.models_skipped)
-        return self.wiener
-
-    def chosen_feedforward(self):
-        """
-        Return the FeedforwardSpec of the best model of the last fit.
-
-        When the best model is the paper's class (``[velocity, acceleration]``,
-        ``atanh``), it is the paper's fit (``self.wiener``, the one reported as
-        ``wiener``), so the default applies exactly what it always did.
-        """
-        if self.models is None and self.wiener is not None:  # no choice was possible
-            return FeedforwardSpec('wiener', theta=tuple(self.wiener.theta),
-                                   phi=self.wiener.phi) if math.isfinite(self.wiener.phi) \
-                else FeedforwardSpec('linear', theta=tuple(self.wiener.theta))
-        best = self.model_fit()
-        if best.spec.bases == DEFAULT_BASES and best.spec.nonlinearity == 'atanh' \
-                and self.wiener is not None and math.isfinite(self.wiener.phi):
-            return FeedforwardSpec('wiener', theta=tuple(self.wiener.theta),
-                                   phi=self.wiener.phi)
-        return model_spec(best)
-
-    def model_fit(self, name=None):
-        """
-        Return a fitted model of the last fit.
-
-        Parameters
-        ----------
-        name : str, optional
-            A name of ``fit.candidates``; default (None or '') the best model.
-
-        Returns
-        -------
-        wirebonder_ff.core.feedforward_models.ModelFit
-
-        """
-        if self.models is None:
-            raise LearningError('no feedforward models fitted yet: call fit_wiener first')
-        name = name or self.models.best
-        if name not in self.models.fits:
-            raise LearningError(f'no fitted model {name!r}; the last fit has '
-                                f'{", ".join(self.models.fits)}')
-        return self.models.fits[name]
-
-    def run_ilc_bf(self, backend, trials, mode='wiener', progress=None, model=None):
-        """
-        ILC-BF relearning of theta on the backend's current task.
-
-        Parameters
-        ----------
-        backend : object
-            Trial backend.
-        trials : int
-            Number of trials.
-        mode : str
-            ``wiener`` (phi fixed at the fitted value), ``linear``, or ``model``
-            (the fitted model ``model``, its nonlinearity fixed, its bases).
-        progress : callable, optional
-            ``progress(index, theta, record)``.
-        model : str, optional
-            For ``mode='model'``: a fitted model's name; default the best.
-
-        Returns
-        -------
-        IlcBfResult
-            History and final theta; stored in ``self.ilc_bf`` under ``mode``
-            (``model:<name>`` for a model).
-
-        """
-        if mode == 'model':
-            return self._run_model_ilc_bf(backend, trials, self.model_fit(model), progress)
-        fit = self.wiener if mode == 'wiener' else self.linear
-        if fit is None:
-            raise LearningError(f'no {mode} fit yet: call fit_wiener first')
-        sp = self.process_sensitivity(backend.sample_time, backend.gains, _loop_delay(backend))
-        phi = fit.phi if mode == 'wiener' else math.inf
-        ff_mode = 'wiener' if math.isfinite(phi) else 'linear'
-        reference = {}
-
-        def runner(theta):
-            spec = FeedforwardSpec(ff_mode, theta=tuple(theta),
-                                   phi=phi if math.isfinite(phi) else 1.0)
-            rec = backend.run(spec)
-            self._check_record(rec)
-            reference.setdefault('r', rec.r.copy())
-            e = corrected_error(rec, sp)  # late commands corrected for, as in NOILC
-            if np.shares_memory(e, rec.signals):
-                return rec
-            signals = rec.signals.copy()
-            signals[2] = e
-            return TrialRecord(signals=signals, meta=rec.meta)
-
-        # The reference comes with the first record: learn from it.
-        first = runner(fit.theta)
-        result = run_ilc_bf(_Replay(first, runner), sp, preview(first.r, _loop_delay(backend)),
-                            fit.theta, trials, phi=phi,
-                            w_relative=self.ilc_bf_w_relative, progress=progress)
-        self.ilc_bf[mode] = result
-        return result
-
-    def _run_model_ilc_bf(self, backend, trials, fit, progress):
-        """ILC-BF of theta of a fitted model, its nonlinearity fixed."""
-        sp = self.process_sensitivity(backend.sample_time, backend.gains)
-
-        def runner(theta):
-            rec = backend.run(model_spec(fit, theta))
-            self._check_record(rec)
-            return rec
-
-        first = runner(fit.theta)
-        phi = fit.nonlinearity.parameters().get('phi')
-        result = run_ilc_bf(_Replay(first, runner), sp, first.r, fit.theta, trials,
-                            phi=math.inf if phi is None else phi,
-                            w_relative=self.ilc_bf_w_relative, progress=progress,
-                            bases=fit.spec.bases, nonlinearity=fit.nonlinearity,
-                            coulomb_velocity=fit.spec.coulomb_velocity)
-        self.ilc_bf[f'model:{fit.spec.name}'] = result
-        return result
-
-
-def _loop_delay(backend):
-    """Return the loop delay d of a backend [samples] (0 for one without the attribute)."""
-    return int(getattr(backend, 'delay_samples', 0))
-
-
-class _Replay:
-    """Trial runner that returns a prerecorded first trial, then runs the rest."""
-
-    def __init__(self, first, runner):
-        self._first = first
-        self._runner = runner
-
-    def __call__(self, theta):
-        if self._first is not None:
-            rec, self._first = self._first, None
-            return rec
-        return self._runner(theta)
