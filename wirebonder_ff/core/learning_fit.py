@@ -38,7 +38,8 @@ class FitSteps:
         Control-relevant fit on the last NOILC result (and the linear fit).
 
         ``delay_samples``: the loop delay d of the backend (its ``delay_samples``);
-        None: that of the backend of the last :meth:`run_ilc` (0 before any).
+        None: that of the backend of the last
+        :meth:`~wirebonder_ff.core.learning.FeedforwardLearner.run_ilc` (0 before any).
 
         Returns
         -------

@@ -83,7 +83,8 @@ class ModelChoice:
     Attributes
     ----------
     fits : dict
-        Name -> :class:`ModelFit` on all the data, each with its ``cv``.
+        Name -> :class:`~wirebonder_ff.core.feedforward_models.ModelFit` on all the
+        data, each with its ``cv``.
     best : str
         Name of the chosen model.
     folds : list of tuple of int
@@ -103,7 +104,7 @@ class ModelChoice:
 
     @property
     def best_fit(self):
-        """Return the chosen :class:`ModelFit`."""
+        """Return the chosen :class:`~wirebonder_ff.core.feedforward_models.ModelFit`."""
         return self.fits[self.best]
 
     def as_results(self):
