@@ -8,19 +8,21 @@ from numpy.testing import assert_allclose
 import pytest
 from scipy.signal import cont2discrete
 
+from wirebonder_ff.core.bases import (_JERK_TAPS, _SNAP_TAPS, feedforward_basis,
+                                      feedforward_operator)
 from wirebonder_ff.core.config import config_from_dict
-from wirebonder_ff.core.feedforward_models import (CANDIDATES, choose_model, DEFAULT_CANDIDATES,
-                                                   fit_model, model_feedforward, ModelFit,
-                                                   ModelSpec, move_windows, parse_candidate)
+from wirebonder_ff.core.feedforward_models import (CANDIDATES, DEFAULT_CANDIDATES, fit_model,
+                                                   model_feedforward, ModelFit, ModelSpec,
+                                                   parse_candidate)
 from wirebonder_ff.core.ilc_bf import BasisIlc, run_ilc_bf
+from wirebonder_ff.core.model_choice import choose_model, move_windows
 from wirebonder_ff.core.nonlinearity import (Algebraic, Atanh, Identity, make_nonlinearity,
                                              Monotone, MONOTONE_LIMIT)
-from wirebonder_ff.core.plant import PlantParameters
+from wirebonder_ff.core.plant_parameters import PlantParameters
 from wirebonder_ff.core.reference import (quintic_duration, quintic_profile, task_reference,
                                           TaskSpec)
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
-from wirebonder_ff.core.wiener import (_JERK_TAPS, _SNAP_TAPS, DOMAIN_MARGIN, feedforward_basis,
-                                       feedforward_operator, fit_wiener, wiener_nonlinearity)
+from wirebonder_ff.core.wiener import DOMAIN_MARGIN, fit_wiener, wiener_nonlinearity
 from wirebonder_ff.oracles import lifted_sp
 
 TS = 5e-4
