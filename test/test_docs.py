@@ -260,3 +260,13 @@ def test_the_core_imports_no_ros_and_no_outer_layer(path):
             if outer or name.startswith(_ROS_MODULES):
                 bad.append(f'line {node.lineno}: import {name}')
     assert not bad, f'core/{path.name} imports outside the core: {bad}'
+
+
+def test_the_readme_layout_names_every_module():
+    readme = (ROOT / 'README.md').read_text(encoding='utf-8')
+    layout = readme[readme.index('## Layout'):]
+    words = set(re.findall(r'[A-Za-z_][A-Za-z0-9_]*', layout))
+    modules = [p for p in (ROOT / 'wirebonder_ff').rglob('*.py')
+               if p.stem not in ('__init__', '__main__')]
+    missing = sorted(str(p.relative_to(ROOT)) for p in modules if p.stem not in words)
+    assert not missing, f'README.md, Layout: modules not named: {missing}'
