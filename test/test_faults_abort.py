@@ -69,6 +69,36 @@ def test_after_an_abort_the_next_trials_do_not_throw_the_stage_away():
     assert all(r.meta['homing_samples'] == 0 for r in records[1:])  # only when needed
 
 
+def test_a_trial_begun_after_coasting_homes_from_where_the_stage_went():
+    # A servo topic fault aborts a trial mid-move: the controller coasts (its readings
+    # not fed back) while the command ramps to zero and the stage runs on. The next
+    # trial decides on homing from the last reading coasted through, not from the
+    # reading before the fault.
+    config = config_from_dict(config_dict())
+    backend = SimulationBackend(config)
+    backend.run(FeedforwardSpec('none'))
+    ctrl = backend.loop.controller
+    plant = backend.loop.plant
+    r = backend.reference
+    ctrl.begin_trial(r, np.zeros_like(r))
+    while ctrl.sample_in_trial < 140:  # into the move
+        plant.advance(ctrl.step(plant.measurement))
+    before_fault = ctrl.last_measurement
+    ctrl.abort('servo topic fault')
+    while ctrl.active:
+        y = plant.measurement
+        plant.advance(ctrl.coast(y))
+    assert abs(y - before_fault) > config['controller']['homing.threshold']
+    ctrl.take_record()
+    ctrl.begin_trial(r, np.zeros_like(r))
+    while ctrl.active:
+        plant.advance(ctrl.step(plant.measurement))
+    rec = ctrl.take_record()
+    assert rec.meta['homed_from'] == y, rec.meta
+    assert not rec.meta['aborted'], rec.meta
+    assert abs(rec.y[0] - r[0]) <= config['controller']['homing.threshold']
+
+
 def test_late_commands_are_counted_only_for_recorded_samples():
     # The realtime controller counts a sample late when its command went out more than
     # a period after the plant published it, for the samples it records (``recording``

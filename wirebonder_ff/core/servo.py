@@ -453,13 +453,22 @@ class ServoController:
             self._home_k = len(self._home)
             self._abort(self.last_command)
 
-    def coast(self):
+    def coast(self, y=math.nan):
         """
-        Answer a sample without using its reading (its source is in doubt).
+        Answer a sample without using its reading for control (its source is in doubt).
 
         The command ramps to zero (over ``ramp_samples`` answered samples, or
         finishes the abort ramp under way) and stays at zero; the next
         :meth:`step` catches the stage where it is then (bumpless).
+
+        Parameters
+        ----------
+        y : float, optional
+            The reading [m]. A finite one is kept as the last measurement (not
+            fed back): the stage moves on while the command ramps down, and a
+            trial begun before the next :meth:`step` decides on homing from
+            where it went (a wrong reading there makes at worst a homing move
+            that aborts at ``error_limit``).
 
         Returns
         -------
@@ -467,6 +476,9 @@ class ServoController:
             Command [A].
 
         """
+        y = float(y)
+        if math.isfinite(y):
+            self.previous_measurement, self.last_measurement = self.last_measurement, y
         if self._ramp == 0 and not self._coasting and self.last_command != 0.0:
             self._ramp, self._ramp_from = self.ramp_samples, self.last_command
         self._coasting = True

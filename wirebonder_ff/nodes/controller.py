@@ -354,7 +354,7 @@ class ControllerNode(Node):
         k = servo.sample_in_trial
         if self.source_fault or (self.mode == 'realtime' and
                                  not self.sources.settled(self._last_sample_time)):
-            u = servo.coast()  # the reading may not be the plant's: hold safe
+            u = servo.coast(y)  # the reading may not be the plant's: hold safe
         else:
             # The plant reports the current applied over [t_k-1, t_k] (command k - 1 - d).
             u = servo.step(y, msg.effort[0] if len(msg.effort) else None)
