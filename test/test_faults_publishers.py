@@ -131,8 +131,12 @@ def _assert_safe(commands):
 
 @pytest.mark.timeout(120)
 def test_a_nonfinite_publisher_on_encoder_does_not_wedge_the_lockstep_node_set(tmp_path):
+    # NOILC from feedback only (ilc.initial zero): this test is about the flow after the
+    # intrusion, and from the nominal feedforward the first NOILC trial's error is mostly
+    # the start left by the feedback-only trial before it (the stage 4e-5 m off r[0],
+    # still moving), which the next trial does not repeat.
     params = write_config(tmp_path / 'params.yaml',
-                          config_dict(learner={'ilc.trials': 2},
+                          config_dict(learner={'ilc.trials': 2, 'ilc.initial': 'zero'},
                                       controller={'diagnostics_period': 0.2}))
     with ros_context() as ros:
         with node_set(ros, params) as (client, procs):
