@@ -29,7 +29,7 @@ from scipy.optimize import least_squares
 from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
                     validate_bases)
 from .nonlinearity import make_nonlinearity, Monotone, NONLINEARITIES
-from .wiener import _validate_fit_data, DOMAIN_MARGIN
+from .wiener import _validate_fit_data, DOMAIN_MARGIN, gauss_newton
 
 __all__ = ['ModelSpec', 'CANDIDATES', 'DEFAULT_CANDIDATES', 'parse_candidate', 'ModelFit',
            'fit_model', 'model_feedforward']
@@ -303,26 +303,9 @@ class _ModelProblem:
         return res, -filtered[1:].T, clipped
 
     def theta_for_h(self, theta, h, iterations=30, rtol=1e-12):
-        """Gauss-Newton on theta with h fixed (as ``wiener._Problem.theta_for_mu``)."""
-        theta = np.array(theta, dtype=float)
-        res, jac, _ = self.residual_and_jacobian(theta, h, with_p=False)
-        cost = float(res @ res)
-        for _ in range(iterations):
-            step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
-            for _ in range(30):
-                trial = theta + step
-                res_t, jac_t, _ = self.residual_and_jacobian(trial, h, with_p=False)
-                cost_t = float(res_t @ res_t)
-                if cost_t <= cost:
-                    break
-                step *= 0.5
-            else:
-                break
-            converged = cost - cost_t <= rtol * cost
-            theta, res, jac, cost = trial, res_t, jac_t, cost_t
-            if converged:
-                break
-        return theta, cost
+        """Gauss-Newton on theta with h fixed (:func:`~wirebonder_ff.core.wiener.gauss_newton`)."""
+        return gauss_newton(lambda t: self.residual_and_jacobian(t, h, with_p=False)[:2],
+                            theta, iterations, rtol)
 
     def refine(self, theta, h, lower, upper):
         """Trust-region least squares on ``(theta, p)`` from a start."""

@@ -21,7 +21,7 @@ from scipy.optimize import least_squares
 from .bases import feedforward_basis, feedforward_operator
 
 __all__ = ['DOMAIN_MARGIN', 'wiener_nonlinearity', 'wiener_feedforward', 'control_relevant_cost',
-           'WienerFit', 'fit_linear', 'fit_wiener', 'cost_landscape']
+           'WienerFit', 'fit_linear', 'fit_wiener', 'cost_landscape', 'gauss_newton']
 
 #: Relative margin of the atanh domain guard.
 DOMAIN_MARGIN = 1e-3
@@ -232,6 +232,48 @@ def fit_linear(sp, f_target, r):
                      seconds=time.perf_counter() - t0)
 
 
+def gauss_newton(evaluate, theta, iterations=30, rtol=1e-12):
+    """
+    Gauss-Newton with backtracking on a least-squares problem in theta.
+
+    Parameters
+    ----------
+    evaluate : callable
+        ``evaluate(theta) -> (residual, jacobian)``.
+    theta : array_like
+        Start.
+    iterations : int
+        Most steps.
+    rtol : float
+        Stop when a step lowers the cost by less than ``rtol`` of it.
+
+    Returns
+    -------
+    tuple
+        ``(theta, cost)`` with ``cost = ||residual||^2``; the cost never increases.
+
+    """
+    theta = np.array(theta, dtype=float)
+    res, jac = evaluate(theta)
+    cost = float(res @ res)
+    for _ in range(iterations):
+        step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
+        for _ in range(30):  # backtracking keeps the cost decreasing
+            trial = theta + step
+            res_t, jac_t = evaluate(trial)
+            cost_t = float(res_t @ res_t)
+            if cost_t <= cost:
+                break
+            step *= 0.5
+        else:
+            break
+        converged = cost - cost_t <= rtol * cost
+        theta, res, jac, cost = trial, res_t, jac_t, cost_t
+        if converged:
+            break
+    return theta, cost
+
+
 class _Problem:
     """Scaled residuals ``SP_hat (f - h) / sigma`` and their Jacobian."""
 
@@ -259,25 +301,8 @@ class _Problem:
 
     def theta_for_mu(self, theta, mu, iterations=30, rtol=1e-12):
         """Gauss-Newton on theta with mu fixed."""
-        theta = np.array(theta, dtype=float)
-        res, jac, _ = self.residual_and_jacobian(theta, mu, with_mu=False)
-        cost = float(res @ res)
-        for _ in range(iterations):
-            step, *_ = np.linalg.lstsq(jac, -res, rcond=None)
-            for _ in range(30):  # backtracking keeps the cost decreasing
-                trial = theta + step
-                res_t, jac_t, _ = self.residual_and_jacobian(trial, mu, with_mu=False)
-                cost_t = float(res_t @ res_t)
-                if cost_t <= cost:
-                    break
-                step *= 0.5
-            else:
-                break
-            converged = cost - cost_t <= rtol * cost
-            theta, res, jac, cost = trial, res_t, jac_t, cost_t
-            if converged:
-                break
-        return theta, cost
+        return gauss_newton(lambda t: self.residual_and_jacobian(t, mu, with_mu=False)[:2],
+                            theta, iterations, rtol)
 
 
 def fit_wiener(sp, f_target, r, grid_points=24, phi_range=(0.6, 60.0),
