@@ -215,6 +215,9 @@ def test_realtime_lost_commands_are_counted_late_and_the_loop_keeps_its_rate(tmp
     with ros_context() as ros:
         with _start(ros, params, 'realtime', [COMMAND], learner=False) as procs:
             procs[2].wait_for_output('relay ready', 30.0)
+            # Commands flow through the relay before the trial: under load its match with
+            # the controller's publisher came late, and then nothing had been dropped yet.
+            procs[2].wait_for_output(r'current_command_raw=[1-9]\d*/', 30.0)
             client = NodeClient(ros, procs=procs)
             client.wait_for_nodes(['plant_simulator', 'controller'])
             diagnostics = client.collect(DiagnosticArray, '/diagnostics')
