@@ -55,6 +55,8 @@ def parse_args(argv=None):
     parser.add_argument('--config', type=Path, default=DEFAULT_CONFIG,
                         help='node-set configuration (node: ros__parameters: form)')
     parser.add_argument('--trials', type=int, default=200, help='trials in all')
+    parser.add_argument('--logs', type=Path, default=None,
+                        help='keep the node logs in this folder (default: a temporary one)')
     parser.add_argument('--warmup', type=int, default=10,
                         help='trials before the first memory sample (rounded up to a '
                         'whole call)')
@@ -68,6 +70,9 @@ def parse_args(argv=None):
                         help='servo mode of plant and controller')
     parser.add_argument('--rate', type=float, default=2000.0,
                         help='servo rate with --mode realtime [Hz] (1000: 1 kHz gains)')
+    parser.add_argument('--delay', type=int, default=None,
+                        help='servo.delay_samples of plant and controller (default: '
+                        'as configured)')
     parser.add_argument('--stress', type=int, default=0,
                         help='busy-looping processes beside the node set')
     return parser.parse_args(argv)
@@ -89,6 +94,9 @@ def build_params(args, folder):
     if args.mode == 'realtime':
         overrides['plant_simulator'] = realtime_overrides(args.rate, plant=True)
         overrides['controller'].update(realtime_overrides(args.rate))
+    if args.delay is not None:
+        for node in ('plant_simulator', 'controller'):
+            overrides.setdefault(node, {})['servo.delay_samples'] = int(args.delay)
     ctrl.update(overrides['controller'])
     task = {k: v for k, v in ctrl.items() if k.startswith('task.')}
     return write_params_file(folder / 'soak_params.yaml', data, overrides, nodes=NODES), task
@@ -208,11 +216,16 @@ def rss_mb(pids):
 
 
 def decoded_records(client):
-    """Collect trial ids from ``trial/record`` (a record that does not decode is counted)."""
+    """
+    Collect trial ids from ``trial/record`` (a record that does not decode is counted).
+
+    Also sums the records' samples and their rejected, lost and late counts.
+    """
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from std_msgs.msg import Float64MultiArray
     from wirebonder_ff.nodes.messages import record_from_message
-    seen = {'ids': [], 'refused': 0, 'aborted': 0}
+    seen = {'ids': [], 'refused': 0, 'aborted': 0,
+            'samples': {'total': 0, 'rejected': 0, 'lost': 0, 'late': 0}}
 
     def decode(msg):
         try:
@@ -222,6 +235,10 @@ def decoded_records(client):
             return
         seen['ids'].append(record.meta.get('trial_id'))
         seen['aborted'] += bool(record.meta.get('aborted'))
+        counts = seen['samples']
+        counts['total'] += int(record.signals.shape[1])
+        for key in ('rejected', 'lost', 'late'):
+            counts[key] += int(record.meta.get(key, 0))
 
     qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE,
                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
@@ -241,7 +258,7 @@ def soak(args):
         print(f'[soak] {args.trials} trials, task {task}, run_ilc of {args.ilc_trials} '
               f'trials after every 4 start_trial calls', flush=True)
         with ros_context(log_dir=Path(tmp) / 'ros_log') as ros, \
-                ProcessGroup(ros.env, Path(tmp) / 'logs') as group:
+                ProcessGroup(ros.env, args.logs or Path(tmp) / 'logs') as group:
             procs = [group.start(command(exe, params), exe) for exe in NODES]
             client = SoakClient(ros, group)
             try:
@@ -319,7 +336,8 @@ def _run(args, client, procs, pids, records, task, servo=None):
             'seconds': round(time.monotonic() - started, 1), 'task': task,
             'start_trial_calls': calls_start, 'run_ilc_calls': calls_ilc,
             'records_seen': len(set(records['ids'])), 'records_refused': records['refused'],
-            'aborted_trials': records['aborted'], 'learning': learn, 'nodes': nodes}
+            'aborted_trials': records['aborted'], 'record_samples': records['samples'],
+            'learning': learn, 'nodes': nodes}
 
 
 def _learned(learn, ok, reply, strict, done):

@@ -25,7 +25,7 @@ from fixtures import small_config, TWO_MOVES
 import numpy as np
 import pytest
 from wirebonder_ff.core.config import servo_from
-from wirebonder_ff.core.correction import bad_fraction, corrected_error
+from wirebonder_ff.core.correction import bad_fraction, corrected_error, on_time_record
 from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.plant import HammersteinPlant
 from wirebonder_ff.core.reference import task_reference
@@ -111,3 +111,21 @@ def test_lost_samples_are_bridged():
     assert e[500] == pytest.approx(0.5 * (rec.e[499] + rec.e[501]))
     assert np.array_equal(np.delete(e, [100, 101, 500]), np.delete(rec.e, [100, 101, 500]))
     assert bad_fraction(rec) == 3 / r.size
+
+
+@pytest.mark.parametrize('fraction', [0.05, 0.3])
+def test_on_time_record_equals_the_on_time_trial(fraction):
+    # Exact linear model: the corrected record (error and command) is the trial with
+    # every command on time, to round-off; the feedback's part by superposition.
+    cfg, r, sp, _ = setup(True)
+    f = 0.5 * np.sin(np.arange(r.size) * 2 * np.pi * 37 * cfg.plant.sample_time)
+    on_time = trial(cfg, f, np.zeros(r.size, dtype=bool))
+    assert on_time_record(on_time, sp, cfg.gains) is on_time  # nothing to correct
+    rec = trial(cfg, f, np.random.default_rng(11).random(r.size) < fraction)
+    fixed = on_time_record(rec, sp, cfg.gains)
+    assert fixed.meta['late'] == 0 and fixed.meta['on_time_corrected'] > 0
+    for row in ('e', 'y', 'u', 'u_applied'):
+        err = np.max(np.abs(getattr(fixed, row) - getattr(on_time, row)))
+        scale = np.max(np.abs(getattr(rec, row) - getattr(on_time, row)))
+        assert scale > 0 and err <= 1e-9 * scale, (row, err, scale)
+    assert np.array_equal(fixed.f, rec.f) and np.array_equal(fixed.r, rec.r)

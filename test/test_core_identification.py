@@ -14,17 +14,20 @@ import time
 import numpy as np
 import pytest
 
-from wirebonder_ff.core.config import config_from_dict
+from wirebonder_ff.core.config import config_from_dict, nominal_model_from
 from wirebonder_ff.core.excitation import design_excitation
 from wirebonder_ff.core.feedback import DiscreteFeedback
 from wirebonder_ff.core.frf import estimate_frf, IdentificationError
 from wirebonder_ff.core.identification import fit_nominal_model, identify
+from wirebonder_ff.core.identify_run import (identify_settings, plan_excitations,
+                                             run_identification)
 from wirebonder_ff.core.nominal import NominalModel
+from wirebonder_ff.core.parameter_table import node_defaults
 from wirebonder_ff.core.plant import HammersteinPlant
 from wirebonder_ff.core.plant_parameters import PlantParameters
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
 from wirebonder_ff.core.servo import ServoController
-from wirebonder_ff.core.trials import run_trial
+from wirebonder_ff.core.trials import CommandDelay, run_trial, TrialRecord
 
 CONFIG = config_from_dict({})
 TS = CONFIG.plant.sample_time
@@ -149,11 +152,11 @@ def test_refuses_a_model_form_that_does_not_fit():
     # Six sample delays in the drive (beyond the delays tried): a large misfit.
     ex, rec, _ = excitation_record({}, periods=3)
     sig = rec.signals.copy()
-    sig[4] = np.roll(sig[4], -6)     # u six samples ahead of what drove y
+    sig[4:6] = np.roll(sig[4:6], -6, axis=1)  # u (and u applied) six samples ahead of y
     with pytest.raises(IdentificationError, match='misfit|SNR'):
         identify(ex.design, sig, KF_CONFIGURED)
     # Three are within the model form: identified as the input delay.
-    sig[4] = np.roll(rec.signals[4], -3)
+    sig[4:6] = np.roll(rec.signals[4:6], -3, axis=1)
     res = identify(ex.design, sig, KF_CONFIGURED)
     assert res.delay_samples == 3 and res.nominal_model().delay_samples == 3
 
@@ -164,3 +167,80 @@ def test_identification_time():
     est = estimate_frf(ex.design, rec)
     fit_nominal_model(est, KF_CONFIGURED)
     assert time.perf_counter() - t0 < 30.0
+
+
+class LateBackend:
+    """Excitation trials of the delay-1 loop where a seeded fraction of commands is late."""
+
+    def __init__(self, plant_kwargs, late_fraction, seed=3):
+        self.plant = HammersteinPlant(PlantParameters(**plant_kwargs))
+        self.sample_time, self.gains, self.delay_samples, self.u_max = TS, CONFIG.gains, 1, 12.0
+        self.servo = ServoController(DiscreteFeedback.from_gains(CONFIG.gains, TS), 12.0,
+                                     2e-3, delay_samples=1)
+        self.line = CommandDelay(1)
+        self.rng = np.random.default_rng(seed)
+        self.fraction = late_fraction
+
+    def run_excitation(self, r, f):
+        late = self.rng.random(r.size + 1) < self.fraction
+        self.servo.begin_trial(r, f)
+        held, k = 0.0, 0
+        while self.servo.active:
+            u = self.servo.step(self.plant.measurement, self.line.applied)
+            if not late[k]:
+                held = u  # on time; late: the plant keeps the previous command (realtime)
+            self.plant.advance(self.line.push(held))
+            k += 1
+        return self.servo.take_record()
+
+
+def test_late_commands_are_identified_from_what_was_applied():
+    # 20 % of the commands late (the realtime plant holds the previous one): the
+    # identification corrects the records to on time with the configured model (3 %
+    # off), then twice with the model it fitted, and meets the same 2 % as on time.
+    backend = LateBackend(PLANTS['rigid'], 0.2)
+    settings = identify_settings(node_defaults('ilc_learner'))
+    model = nominal_model_from(node_defaults('ilc_learner'), 1.0 / TS)
+    seen = []
+    res = run_identification(backend, settings, model, progress=lambda j, rec: seen.append(rec))
+    assert all(rec.meta['late'] > 0.15 * rec.signals.shape[1] for rec in seen)
+    plant = backend.plant.params
+    assert res.mass_over_kf == pytest.approx(plant.mass / plant.motor_constant, rel=0.02)
+    # Without the correction the same records do not support the fit (or miss the mass).
+    design = plan_excitations(settings, TS)[0].design
+    try:
+        raw = identify(design, seen, model.motor_constant)
+    except IdentificationError:
+        return
+    assert abs(raw.mass_over_kf / (plant.mass / plant.motor_constant) - 1.0) > 0.02
+
+
+def test_late_commands_with_a_model_far_off_are_refused():
+    # Where the model misses the machine (a 300 Hz mode it lacks), the correction of
+    # the late commands is off by the model error: refused with the reason, not a
+    # wrong model.
+    backend = LateBackend(PLANTS['flex_300_z0.01'], 0.2)
+    settings = identify_settings(node_defaults('ilc_learner'))
+    model = nominal_model_from(node_defaults('ilc_learner'), 1.0 / TS)
+    with pytest.raises(IdentificationError, match='came late'):
+        run_identification(backend, settings, model)
+
+
+def test_lost_samples_are_bridged_up_to_a_limit():
+    ex, rec, plant = excitation_record(PLANTS['rigid'])
+    truth = plant.mass / plant.motor_constant
+    n = rec.signals.shape[1]
+    rng = np.random.default_rng(5)
+    for fraction, ok in ((0.005, True), (0.02, False)):
+        lost = np.sort(rng.choice(np.arange(1, n - 1), int(fraction * n), replace=False))
+        sig = rec.signals.copy()
+        sig[1, lost] = sig[1, lost - 1]  # as the controller records them: y held
+        sig[2, lost] = sig[0, lost] - sig[1, lost]
+        bad = TrialRecord(signals=sig, meta=dict(rec.meta, lost=int(lost.size),
+                                                 lost_at=lost.tolist()))
+        if ok:
+            res = identify(ex.design, bad, KF_CONFIGURED)
+            assert res.mass_over_kf == pytest.approx(truth, rel=0.02)
+        else:
+            with pytest.raises(IdentificationError, match='lost'):
+                identify(ex.design, bad, KF_CONFIGURED)

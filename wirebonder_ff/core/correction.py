@@ -15,11 +15,20 @@ does not have). It costs one O(N) filter pass of
 :class:`~wirebonder_ff.core.sensitivity.ProcessSensitivity`. Samples without a
 measurement (lost encoder samples, ``meta['lost_at']``) are bridged by linear
 interpolation of e.
+
+Identification needs the input too: :func:`on_time_record` gives the record of
+the trial with every command on time, ``e0 = e + SP_hat delta`` and ``u0 = u + C
+SP_hat delta`` (the feedback's answer to the corrected error, by superposition:
+``u0 = C e0 + f``), which is periodic again under a periodic excitation.
 """
 
 import numpy as np
+from scipy.signal import lfilter
 
-__all__ = ['bad_fraction', 'corrected_error']
+from .feedback import pid_transfer_function
+from .trials import TrialRecord
+
+__all__ = ['bad_fraction', 'corrected_error', 'on_time_record']
 
 
 def bad_fraction(record):
@@ -66,3 +75,38 @@ def corrected_error(record, sp):
             k = np.arange(n)
             out[~mask] = np.interp(k[~mask], k[mask], out[mask])
     return out
+
+
+def on_time_record(record, sp, gains):
+    """
+    Return the record the trial would have had with every command on time.
+
+    Parameters
+    ----------
+    record : wirebonder_ff.core.trials.TrialRecord
+        The trial (rows r, y, e, f, u, u_applied; ``meta['lost_at']``).
+    sp : wirebonder_ff.core.sensitivity.ProcessSensitivity
+        SP_hat of the loop (with its delay z^-d).
+    gains : wirebonder_ff.core.feedback.PidGains
+        The feedback the trial ran with.
+
+    Returns
+    -------
+    TrialRecord
+        Rows ``r, r - e0, e0, f, u0, u0`` with ``e0`` from :func:`corrected_error`
+        and ``u0 = u + C SP_hat delta`` [m, A]; ``meta`` a copy with ``late`` 0,
+        ``lost`` 0 and ``lost_at`` empty (bridged) and ``on_time_corrected``
+        the number of commands corrected. The record itself when nothing was
+        late or lost.
+
+    """
+    delta = record.u_applied - record.u
+    if not np.any(delta) and not record.meta.get('lost_at'):
+        return record
+    e0 = corrected_error(record, sp)
+    b, a = pid_transfer_function(gains, sp.sample_time)
+    u0 = record.u + lfilter(b, a, sp.apply(delta))
+    signals = np.vstack([record.r, record.r - e0, e0, record.f, u0, u0])
+    meta = dict(record.meta, late=0, lost=0, lost_at=[],
+                on_time_corrected=int(np.count_nonzero(delta)))
+    return TrialRecord(signals=signals, meta=meta)

@@ -16,8 +16,10 @@ Closed-loop estimate
 feedforward f, periodic and independent of the noise, is the instrument, so
 ``Y / U = (Y / F) / (U / F)`` is consistent (the noise that the feedback feeds
 from y back into u averages out; a ratio per period would be biased). The
-measured u is used rather than the controller model ``u = C e + f``: it is
-what the drive was commanded, including the actuator clip, and it does not
+measured input is used rather than the controller model ``u = C e + f``: the
+current the plant reported applying (the ``u_applied`` row; the command u where
+a record has none), which includes the actuator clip and the commands that came
+too late on the wall clock (the plant held the previous one), and does not
 rely on the controller running exactly the Tustin PID of the configuration.
 """
 
@@ -25,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ['IdentificationError', 'FrfEstimate', 'estimate_frf']
+__all__ = ['IdentificationError', 'FrfEstimate', 'estimate_frf', 'MAX_LOST_FRACTION']
 
 
 class IdentificationError(ValueError):
@@ -72,13 +74,26 @@ class FrfEstimate:
         return np.abs(self.frf) / np.maximum(self.frf_std, 1e-300)
 
 
+#: Largest fraction of lost encoder samples an excitation record may have (bridged).
+MAX_LOST_FRACTION = 0.01
+
+
 def _signals(record):
+    """
+    Return the rows r, y, e, f, u of an excitation record, u the applied input.
+
+    With a ``u_applied`` row (the current the plant reported applying) that row
+    is the input: a command that came late (realtime) changes what the plant
+    got, and the plant FRF is from what it got. Lost encoder samples
+    (``meta['lost_at']``, at most :data:`MAX_LOST_FRACTION`) are bridged by
+    linear interpolation of e and y; rejected (non-finite) readings, aborted
+    or clipped trials refuse.
+    """
     sig = getattr(record, 'signals', record)
     sig = np.asarray(sig, dtype=float)
     if sig.ndim != 2 or sig.shape[0] not in (5, 6):
         raise IdentificationError(f'a record must have the rows r, y, e, f, u (and '
                                   f'u_applied); got shape {sig.shape}')
-    sig = sig[:5]
     meta = getattr(record, 'meta', {}) or {}
     if meta.get('aborted'):
         raise IdentificationError(f'excitation trial {meta.get("trial_id")} was aborted: '
@@ -86,11 +101,25 @@ def _signals(record):
     if meta.get('saturated', 0):
         raise IdentificationError(f'{meta["saturated"]} samples of the excitation trial were '
                                   'clipped at u_max: lower peak_fraction')
-    bad = sum(int(meta.get(k, 0)) for k in ('rejected', 'lost', 'late'))
-    if bad:
-        raise IdentificationError(f'{bad} rejected, lost or late samples in an excitation '
-                                  'trial: the periods are no longer comparable')
-    return sig
+    if int(meta.get('rejected', 0)):
+        raise IdentificationError(f'{meta["rejected"]} non-finite encoder readings in an '
+                                  'excitation trial')
+    lost = np.asarray(meta.get('lost_at') or [], dtype=int)
+    if lost.size > MAX_LOST_FRACTION * sig.shape[1]:
+        raise IdentificationError(f'{lost.size} of {sig.shape[1]} encoder samples of an '
+                                  f'excitation trial were lost (more than '
+                                  f'{100 * MAX_LOST_FRACTION:g} %): the periods are no longer '
+                                  'comparable')
+    out = sig[:5].copy()
+    if sig.shape[0] == 6:
+        out[4] = sig[5]
+    if lost.size:
+        k = np.arange(sig.shape[1])
+        keep = np.ones(k.size, dtype=bool)
+        keep[lost] = False
+        for row in (1, 2):
+            out[row, ~keep] = np.interp(k[~keep], k[keep], out[row, keep])
+    return out
 
 
 def estimate_frf(design, records, min_periods=3, max_u_fraction=0.3):

@@ -29,6 +29,16 @@ peak velocity of the excitation's own response on the nominal model is about
 11.5 mm/s, so the move never reverses and the smoothed friction sign stays at
 +-1. Travel: 15 mm/s x 2.2 s = 33 mm out and back (the previous single-trial
 design needed 0.16 m).
+
+Late commands (wall clock)
+--------------------------
+A record whose ``u_applied`` differs from ``u`` (commands that came too late, the
+plant held the previous one) is not periodic any more: the late samples are a
+random input perturbation whose response leaks across the periods. Its on-time
+equivalent (:func:`~.correction.on_time_record`: ``e + SP_hat delta``, ``u + C
+SP_hat delta``) is estimated instead, first with the current nominal model, then
+again with the model that pass identified (the residual is the model error
+times the perturbation's response).
 """
 
 from dataclasses import replace
@@ -37,6 +47,7 @@ import time
 
 import numpy as np
 
+from .correction import on_time_record
 from .excitation import design_excitation, predict_excitation_velocity
 from .frf import estimate_frf, IdentificationError
 from .identification import fit_nominal_model, IdentificationResult
@@ -179,17 +190,52 @@ def run_identification(backend, settings, model, gains=None, progress=None):
         if progress is not None:
             progress(j, rec)
     t0 = time.perf_counter()
-    est = estimate_frf(plans[0].design, records)
     options = {'max_modes': int(settings['identify.max_modes']),
                'max_fit_error': settings['identify.max_fit_error']}
+    loop = int(getattr(backend, 'delay_samples', 0))
+    design = plans[0].design
+    records_used, est = records, None
+    late = sum(int(np.count_nonzero(rec.u_applied != rec.u)) for rec in records)
     try:
+        if late:
+            records_used = _on_time_records(records, design, model, gains, ts, loop, options)
+        est = estimate_frf(design, records_used)
         result = fit_nominal_model(est, model.motor_constant, **options)
     except IdentificationError as err:
-        err.frf = est   # the measurement stands; the model form does not fit it
-        raise
+        if late:  # say so: the reason may be the correction, not the machine
+            total = sum(rec.signals.shape[1] for rec in records)
+            err = IdentificationError(
+                f'{err} ({100 * late / total:.3g} % of the excitation commands came late '
+                '(realtime); their correction needs a nominal model close to the machine)')
+        if est is not None:
+            err.frf = est   # the measurement stands; the model form does not fit it
+        raise err
     result.full_frf = est   # the whole measured band, for the robustness filter
     result.seconds = time.perf_counter() - t0
     return result
+
+
+#: Passes of the late-command correction: each corrects with the model the previous one fitted.
+LATE_PASSES = 3
+
+
+def _on_time_records(records, design, model, gains, ts, loop, options):
+    """
+    Return the records corrected for their late commands (loop delay ``loop``).
+
+    The first correction uses ``model``; each of the next ``LATE_PASSES - 1``
+    uses the model fitted (without the refusals of SNR and misfit, which the
+    final fit applies) on the records the previous one corrected.
+    """
+    relaxed = dict(options, min_snr=0.0, max_fit_error=math.inf)
+    for j in range(LATE_PASSES):
+        sp = ProcessSensitivity.from_nominal(replace(model, servo_rate_hz=1.0 / ts), gains, loop)
+        fixed = [on_time_record(rec, sp, gains) for rec in records]
+        if j == LATE_PASSES - 1:
+            break
+        fit = fit_nominal_model(estimate_frf(design, fixed), model.motor_constant, **relaxed)
+        model = replace(fit.nominal_model(), delay_samples=max(fit.delay_samples - loop, 0))
+    return fixed
 
 
 def robustness_filter_for(identification, model, gains, wf_relative, margin, k_std):

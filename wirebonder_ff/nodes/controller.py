@@ -41,8 +41,8 @@ from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
 from .executors import realtime_scheduling, run_node, take
-from .messages import (publish_status, record_message, record_qos, servo_qos, stamp_to_ns,
-                       yaml_reply)
+from .messages import (encoder_qos, publish_status, record_message, record_qos, servo_qos,
+                       stamp_to_ns, yaml_reply)
 from .parameters import check_overrides, declare_from_table, ParameterGuard
 from ..core.bases import DEFAULT_BASES
 from ..core.config import feedforward_from, gains_from, servo_from, task_from
@@ -181,6 +181,7 @@ class ControllerNode(Node):
         self.clipped_total = 0
         self.stats = LoopStatistics()
         self._records = []
+        self._waiting = []  # realtime: the encoder samples taken in one poll
         self._last_sample_time = time.monotonic()
         # Publishers, subscriptions, services.
         group = MutuallyExclusiveCallbackGroup()
@@ -192,7 +193,8 @@ class ControllerNode(Node):
                              for topic in ('reference', 'tracking_error', 'feedforward')]
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
         self._encoder_sub = self.create_subscription(JointState, 'encoder', self._on_encoder,
-                                                     qos, callback_group=group)
+                                                     encoder_qos(self.mode),
+                                                     callback_group=group)
         if self.mode == 'realtime':
             self.poll = self._poll  # run_nodes serves it with poll_loop
             self.poll_subscriptions = [self._encoder_sub]  # answer as soon as y_k arrives
@@ -303,9 +305,9 @@ class ControllerNode(Node):
                           feedforward=values['feedforward.mode'], clipped=clipped)
 
     # -- servo path -------------------------------------------------------------------
-    def _on_encoder(self, msg):
+    def _on_encoder(self, msg, answer=True):
         """
-        Answer one encoder sample.
+        Answer one encoder sample (``answer`` false: step and record it, publish nothing).
 
         The plant reports in ``effort[0]`` the command it applied over the last
         interval (in place of the command of d + 1 samples before): recorded in
@@ -320,8 +322,9 @@ class ControllerNode(Node):
             self.dropped_rejected += 1
             return
         first = self._trial_first_stamp
-        if self.servo.active and first is not None and t_ns < first:
-            self._plant_restarted(t_ns)  # the trial ran on the old plant's last sample
+        if self.servo.active and t_ns < (self.last_stamp if first is None else first):
+            # The trial ran on the old plant's last sample, or was to start on it.
+            self._plant_restarted(t_ns)
         elif discontinuous(self.last_stamp, t_ns) and self._stamp_jump(t_ns):
             return
         if t_ns < self.last_stamp - 1 and not self.servo.active:
@@ -358,11 +361,12 @@ class ControllerNode(Node):
         else:
             # The plant reports the current applied over [t_k-1, t_k] (command k - 1 - d).
             u = servo.step(y, msg.effort[0] if len(msg.effort) else None)
-        self._publish_command(t_ns, u)
-        self.stats.tick(time.monotonic())
+        if answer:
+            self._publish_command(t_ns, u)
+            self.stats.tick(time.monotonic())
         if in_trial:
-            if self.values['monitoring.publish'] and recording:
-                self._monitor_sample(k)
+            if answer and self.values['monitoring.publish'] and recording:
+                self._monitor_sample(k)  # live view: the answered samples
             if not servo.active:
                 self._finish_trial()
 
@@ -419,24 +423,42 @@ class ControllerNode(Node):
         End the running trial at once: a stamp older than its first sample came.
 
         The plant was restarted (its time starts from 0 again) just before the
-        trial started, so the trial answered the old plant's last sample. Older
-        stamps newer than the trial's first are out of order and ignored instead.
+        trial started, so the trial answered the old plant's last sample (or,
+        before the trial's first sample, a stamp older than the last one came).
+        Older stamps newer than the trial's first are out of order and ignored
+        instead.
         """
+        first = self._trial_first_stamp
+        since = (f'before the first sample of the trial at {first * 1e-9:.6f} s' if first
+                 is not None else f'before the last sample at {self.last_stamp * 1e-9:.6f} s')
         self.servo.stall(f'plant restarted: encoder time went back to {t_ns * 1e-9:.6f} s, '
-                         'before the first sample of the trial at '
-                         f'{self._trial_first_stamp * 1e-9:.6f} s')
+                         f'{since}')
         self.get_logger().error(f'trial {self.trial_id} aborted: the plant was restarted')
         self._trial_first_stamp = None
         self._finish_trial()
 
     def _poll(self):
-        """Take and answer waiting encoder samples (realtime); True if any."""
+        """
+        Take the waiting encoder samples (realtime); True if any.
+
+        Every one is stepped and recorded in order (the feedback sees every
+        sample, the record loses none). Only the samples whose command can still
+        reach the plant in time are answered: the newest d (the plant applies the
+        answer to y_k from t_k+d on); an older one's command would come too late,
+        and the plant holds the newest it has (reported back as ``u_applied``).
+        """
         msg = take(self._encoder_sub)
         if msg is None:
             return False
+        waiting = self._waiting
         while msg is not None:
-            self._on_encoder(msg)
+            waiting.append(msg)
             msg = take(self._encoder_sub)
+        newest = stamp_to_ns(waiting[-1].header.stamp)
+        horizon = self.servo.delay_samples * self.period_ns
+        for msg in waiting:
+            self._on_encoder(msg, answer=newest - stamp_to_ns(msg.header.stamp) < horizon)
+        waiting.clear()
         return True
 
     def _watchdog(self):

@@ -18,7 +18,8 @@ import yaml
 
 from ..core.trials import TrialRecord
 
-__all__ = ['servo_qos', 'record_qos', 'stamp_to_ns', 'ns_to_stamp', 'record_message',
+__all__ = ['servo_qos', 'encoder_qos', 'ENCODER_QUEUE', 'record_qos', 'stamp_to_ns',
+           'ns_to_stamp', 'record_message',
            'record_from_message', 'yaml_reply', 'publish_status']
 
 
@@ -33,6 +34,25 @@ def servo_qos(mode):
         return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                           reliability=ReliabilityPolicy.RELIABLE)
     return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
+                      reliability=ReliabilityPolicy.BEST_EFFORT)
+
+
+#: Realtime encoder samples queued for the controller (8 ms at 2 kHz): a controller that
+#: fell behind takes every sample in order and answers the newest.
+ENCODER_QUEUE = 16
+
+
+def encoder_qos(mode):
+    """
+    Return the QoS of ``encoder``.
+
+    As :func:`servo_qos`, but in realtime a queue of :data:`ENCODER_QUEUE`
+    samples: the controller records and steps through every sample that came
+    while it was busy (none is lost for learning) and answers only the newest.
+    """
+    if mode == 'lockstep':
+        return servo_qos(mode)
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=ENCODER_QUEUE,
                       reliability=ReliabilityPolicy.BEST_EFFORT)
 
 

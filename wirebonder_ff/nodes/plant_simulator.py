@@ -21,19 +21,22 @@ Modes (parameter ``mode``, fixed at start):
   ``heartbeat`` seconds (same stamp, same value) so a late joiner or a lost
   message cannot stall the loop.
 - ``realtime``: a loop on absolute deadlines of a monotonic clock (``next +=
-  Ts``, never a drifting timer) takes the newest command (zero-order hold) at
-  every deadline and applies it from there on (after d - 1 more samples: the
-  command answering y_k arrives after t_k, so d = 0 is refused); a sample
-  whose command (stamped for the previous sample) has not arrived by its
-  deadline is counted late, and the newest command that did arrive (an answer
-  to an older sample) is held. The loop sleeps until the deadline,
+  Ts``, never a drifting timer). At the deadline t_k+1 it integrates the interval
+  that ended and picks the command for the next one by its stamp: u_w, w = k + 1
+  - d, the answer to the sample published d periods before (the command answering
+  y_k has until t_k+d to arrive; d = 0 is refused). A command that has not
+  arrived by then makes the sample late, and the newest command that did arrive
+  (an answer to an older sample) is held. The loop sleeps until the deadline,
   then takes the commands directly from the subscription on the main thread (no
   executor wake-up per sample, no second Python thread competing for the
   interpreter), and runs the executor for services and timers in between. A
   sample counts as missed when it was late or the loop woke more than half a
-  period after its deadline. Without a new command for ``command_timeout`` the
-  amplifier is off: no current, and its dynamic brake (``brake_damping``) stops
-  the stage, until commands come again. The process runs under SCHED_FIFO
+  period after its deadline. When the oldest sample not yet answered by any
+  command was published more than ``command_timeout`` ago, the amplifier is
+  off: no current, and its dynamic brake (``brake_damping``) stops the stage,
+  until commands come again. (The wait counts from the publication, so a stall
+  of the plant's own loop, which leaves the controller nothing to answer, does
+  not engage the brake when the loop catches up.) The process runs under SCHED_FIFO
   (``realtime_priority``) where the kernel allows it.
 """
 
@@ -41,13 +44,14 @@ import math
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import numpy as np
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from .executors import realtime_scheduling, run_node, take_with_info
-from .messages import ns_to_stamp, publish_status, servo_qos, stamp_to_ns
+from .messages import encoder_qos, ns_to_stamp, publish_status, servo_qos, stamp_to_ns
 from .parameters import check_overrides, declare_from_table, ParameterGuard
 from ..core.config import check_loop_delay, Config
 from ..core.loop_statistics import LoopStatistics
@@ -57,6 +61,8 @@ from ..core.trials import CommandDelay
 from ..processes import PLANT_SIMULATOR
 
 __all__ = ['PlantSimulatorNode', 'main']
+
+_PUBLISHED_RING = 256  # publication times kept (realtime command timeout) [samples]
 
 
 class PlantSimulatorNode(Node):
@@ -82,18 +88,28 @@ class PlantSimulatorNode(Node):
         self.missed = 0
         self.command_timeouts = 0
         self._timed_out = None
+        self._published_at = np.full(_PUBLISHED_RING, -math.inf)  # monotonic [s], by k % ring
         self.nonfinite_commands = 0
         self.foreign_commands = 0  # realtime: stamps that answer none of our recent samples
         self.command_publishers = 0
         self.stats = LoopStatistics()
-        self._latest = None  # (stamp_ns, u, arrival monotonic) of the newest command
         self._applied = 0.0  # command applied over the last sample interval [A]
-        self._delay = CommandDelay(self.values['servo.delay_samples'])
-        self._held = 0.0  # realtime: the newest command at the last deadline [A]
+        d = self.values['servo.delay_samples']
+        self.delay_samples = d
+        # Realtime picks the command for the next interval by its stamp (it answers the
+        # sample d - 1 before the last one): one sample of the delay is the wall clock's.
+        self._delay = CommandDelay(d if self.mode == 'lockstep' else 1)
+        self._held = 0.0  # realtime: the command picked at the last deadline [A]
+        # Realtime: commands received, by stamp index k % ring (u, k, reception wall ns).
+        self._ring_u = np.zeros(_PUBLISHED_RING)
+        self._ring_k = np.full(_PUBLISHED_RING, -1, dtype=np.int64)
+        self._ring_wall = np.zeros(_PUBLISHED_RING, dtype=np.int64)
+        self._published_wall = np.zeros(_PUBLISHED_RING, dtype=np.int64)
+        self._newest_k = -1  # stamp index of the newest command received
         # Publishers / subscriptions.
         servo = MutuallyExclusiveCallbackGroup()
         qos = servo_qos(self.mode)
-        self.encoder_pub = self.create_publisher(JointState, 'encoder', qos)
+        self.encoder_pub = self.create_publisher(JointState, 'encoder', encoder_qos(self.mode))
         self.clock_pub = self.create_publisher(Clock, 'clock', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
         self._command_sub = self.create_subscription(JointState, 'current_command',
@@ -113,7 +129,6 @@ class PlantSimulatorNode(Node):
             self.poll_subscriptions = []  # commands are only needed at the deadline
             self.poll_deadline = lambda: self._next_deadline
             self.poll_period = self.period  # poll_loop sizes the executor's slot by it
-            self._published_wall_ns = 0
         self.scheduling = (realtime_scheduling(self, self.values['realtime_priority'])
                            if self.mode == 'realtime' else 'SCHED_OTHER (lockstep)')
         self.get_logger().info(
@@ -129,7 +144,9 @@ class PlantSimulatorNode(Node):
         msg.position = [self.plant.measurement]
         msg.effort = [self._applied]  # the current applied over the last interval
         self.encoder_pub.publish(msg)
-        self._published_wall_ns = time.time_ns()
+        i = self.plant.sample % _PUBLISHED_RING
+        self._published_wall[i] = time.time_ns()
+        self._published_at[i] = time.monotonic()
         if self.mode == 'lockstep' and self.values['publish_clock']:
             ns_to_stamp(self._clock_msg.clock, t_ns)
             self.clock_pub.publish(self._clock_msg)
@@ -144,10 +161,8 @@ class PlantSimulatorNode(Node):
     # -- lockstep -------------------------------------------------------------------
     def _on_command(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
-        if self.mode == 'realtime':  # the executor took it between deadlines: hold it
-            if self._ours(t_ns):
-                self._latest = (t_ns, self._command_value(msg), time.monotonic(),
-                                time.time_ns())
+        if self.mode == 'realtime':  # the executor took it between deadlines: keep it
+            self._keep(t_ns, self._command_value(msg), time.time_ns())
             return
         expected = self.plant.sample * self.period_ns
         if t_ns != expected:
@@ -180,35 +195,39 @@ class PlantSimulatorNode(Node):
         if now < self._next_deadline:
             return False
         got = take_with_info(self._command_sub)
-        while got is not None:  # the newest command (best effort, depth 1: usually one)
+        while got is not None:  # the commands that came since the last deadline
             msg, info = got
-            t_ns = stamp_to_ns(msg.header.stamp)
-            if self._ours(t_ns):
-                self._latest = (t_ns, self._command_value(msg), now, info['received_timestamp'])
+            self._keep(stamp_to_ns(msg.header.stamp), self._command_value(msg),
+                       info['received_timestamp'])
             got = take_with_info(self._command_sub)
         period = self.period
         deadline = self._next_deadline
         self.stats.tick(now)
         overrun = now - deadline > 0.5 * period
         self.overruns += overrun
-        latest = self._latest
+        # The next interval applies u_w, w = s + 1 - d: it answers y_w, published d
+        # periods ago. Missing (late): the newest command before it is held.
+        w = self.plant.sample + 1 - self.delay_samples
+        k = self._newest_before(w)
+        late = k != w
         braked = False
-        late = latest is None or latest[0] != self.plant.sample * self.period_ns
-        if latest is not None:
-            self._held = latest[1]  # zero-order hold of the newest command
-            if not late:  # from publishing y_k to receiving u_k, on the system clock
-                self.stats.latency((latest[3] - self._published_wall_ns) * 1e-9)
-            elif now - latest[2] > self.values['command_timeout']:
+        if k >= 0:
+            i = k % _PUBLISHED_RING
+            self._held = float(self._ring_u[i])
+            if not late:  # from publishing y_w to receiving u_w, on the system clock
+                self.stats.latency((int(self._ring_wall[i]) -
+                                    int(self._published_wall[i])) * 1e-9)
+        if late and self._newest_k >= 0:
+            if now - self._waiting_since(self._newest_k) > self.values['command_timeout']:
                 braked = True  # the controller is gone: amplifier off, dynamic brake
                 self._held = 0.0
-                if not self.command_timeouts or self._latest is not self._timed_out:
+                if not self.command_timeouts or self._timed_out != self._newest_k:
                     self.get_logger().error('no command for more than command_timeout: '
                                             'current off, dynamic brake on')
                 self.command_timeouts += 1
-                self._timed_out = latest
+                self._timed_out = self._newest_k
         self.late_samples += late
         self.missed += late or overrun
-        # The newest command applies from this deadline on (d = 1), later for d > 1.
         self._applied = 0.0 if braked else self._delay.push(self._held)
         self.plant.advance(self._applied, braked)
         self._publish_sample()
@@ -216,6 +235,39 @@ class PlantSimulatorNode(Node):
         if now - self._next_deadline > 10 * period:  # far behind: resynchronise
             self._next_deadline = now + period
         return True
+
+    def _keep(self, t_ns, u, received_wall_ns):
+        """Keep a received command by its stamp (realtime); foreign stamps are counted."""
+        if not self._ours(t_ns):
+            return
+        k = t_ns // self.period_ns
+        i = k % _PUBLISHED_RING
+        self._ring_u[i], self._ring_k[i], self._ring_wall[i] = u, k, received_wall_ns
+        if k > self._newest_k:
+            self._newest_k = k
+
+    def _newest_before(self, w):
+        """Return the newest stamp index <= ``w`` received in the ring (-1: none)."""
+        ring_k = self._ring_k
+        for k in range(w, max(w - 100, -1), -1):
+            if ring_k[k % _PUBLISHED_RING] == k:
+                return k
+        return -1
+
+    def _waiting_since(self, answered):
+        """
+        Return when the oldest sample after the answered one was published [s, monotonic].
+
+        ``answered`` is the stamp index the newest command answers; a sample
+        older than the ring of publication times counts as published long ago,
+        none (every published sample answered) as never.
+        """
+        k = answered + 1
+        if k > self.plant.sample:  # every published sample is answered
+            return math.inf
+        if self.plant.sample - k >= _PUBLISHED_RING:
+            return -math.inf
+        return float(self._published_at[k % _PUBLISHED_RING])
 
     def _ours(self, t_ns):
         """
