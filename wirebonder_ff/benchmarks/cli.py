@@ -59,6 +59,8 @@ def _parser():
     p.add_argument('--rate', type=float, default=0.0,
                    help='drive: publish periodically at this rate [Hz] (0 = free running)')
     p.add_argument('--priority', type=int, default=0, help='SCHED_FIFO priority (0 = off)')
+    p.add_argument('--delay', type=int, default=1,
+                   help='drive: the answer to sample k is due by deadline k + delay')
     return parser
 
 

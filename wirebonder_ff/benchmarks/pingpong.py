@@ -122,7 +122,12 @@ class Drive:
         return out
 
     def periodic(self, node, executor, seconds):
-        """Like the plant: sleep to an absolute deadline, take the newest answer, send k."""
+        """
+        Like the plant: sleep to an absolute deadline, take the answers, send k.
+
+        A sample is late when the answer to sample k - d (``--delay``) has not
+        come by deadline k, as the plant applies it (d = 1: the previous sample's).
+        """
         from ..nodes.executors import take
 
         ns_to_stamp, stamp_to_ns = self._ns_to_stamp, self._stamp_to_ns
@@ -130,6 +135,8 @@ class Drive:
         period = 1.0 / self.args.rate
         n = int(round(seconds / period))
         late = overruns = missed = 0
+        delay = max(int(getattr(self.args, 'delay', 1)), 1)
+        newest = -1  # stamp of the newest answer taken [ns]
         while self.pub.get_subscription_count() == 0 or self.sub.get_publisher_count() == 0:
             executor.spin_once(timeout_sec=0.05)
         executor.remove_node(node)  # take() only from here on
@@ -140,13 +147,13 @@ class Drive:
             if due > now:
                 time.sleep(due - now)
                 now = time.monotonic()
-            answer, got = None, take(self.sub)
+            got = take(self.sub)
             while got is not None:
-                answer, got = got, take(self.sub)
+                newest = max(newest, stamp_to_ns(got.header.stamp))
+                got = take(self.sub)
             if k > first:
                 over = now - due > 0.5 * period
-                behind = answer is None or \
-                    stamp_to_ns(answer.header.stamp) != (k - 1) * self.period_ns
+                behind = newest < (k - delay) * self.period_ns  # as the plant: d periods
                 overruns += over
                 late += behind
                 missed += over or behind
@@ -275,7 +282,7 @@ def raw_round_trip(seconds, executor='single', qos='lockstep'):
         return raw.last
 
 
-def raw_periodic(rate, seconds, priority):
+def raw_periodic(rate, seconds, priority, delay=1):
     """
     Measure the floor of the realtime loop: plain rclpy, periodic, same QoS and scheduling.
 
@@ -283,9 +290,10 @@ def raw_periodic(rate, seconds, priority):
     the plant: sleep, take the newest answer, publish), an ``echo`` process
     answers from a plain executor callback. Returns the fraction of samples whose
     answer was not back by the next deadline (``late_fraction``) and of wake-ups
-    more than half a period late (``overrun_fraction``).
+    more than half a period late (``overrun_fraction``); the answer to sample k is
+    due by deadline k + ``delay`` (the loop delay d of the plant).
     """
-    base = _CHILD + ['--qos', 'realtime', '--priority', str(priority)]
+    base = _CHILD + ['--qos', 'realtime', '--priority', str(priority), '--delay', str(delay)]
     with RosPhase('raw_periodic') as phase:
         phase.start(base + ['--role', 'echo'], 'echo')
         drive = phase.start(base + ['--role', 'drive', '--rate', rate, '--seconds', seconds,

@@ -100,10 +100,12 @@ def _floors(rate, seconds, config_path):
     progress(f'loop realtime: raw round trip {raw["round_trip_hz"]:.1f} Hz, RTT p50 '
              f'{rtt[0]:.0f} us, p99 {rtt[1]:.0f} us, max {rtt[2]:.0f} us (period '
              f'{1e6 / rate:.0f} us)')
-    priority = load_config(config_path)['plant_simulator']['realtime_priority']
-    floor = raw_periodic(rate, raw_seconds, priority)
-    progress(f'loop realtime: floor, plain rclpy periodic at {rate:g} Hz with the same QoS '
-             f'and scheduling (SCHED_FIFO {priority}, 0 = off), {raw_seconds:g} s: '
+    plant = load_config(config_path)['plant_simulator']
+    priority, delay = plant['realtime_priority'], plant['servo.delay_samples']
+    floor = raw_periodic(rate, raw_seconds, priority, delay)
+    progress(f'loop realtime: floor, plain rclpy periodic at {rate:g} Hz with the same QoS, '
+             f'scheduling (SCHED_FIFO {priority}, 0 = off) and loop delay (answer due '
+             f'{delay} period(s) later), {raw_seconds:g} s: '
              f'{floor["miss_fraction"]:.4f} missed ({floor["late_fraction"]:.4f} late, '
              f'{floor["overrun_fraction"]:.4f} overruns)')
     return raw, floor

@@ -41,7 +41,7 @@ from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
 from .executors import realtime_scheduling, run_node, take
-from .messages import (encoder_qos, publish_status, record_message, record_qos, servo_qos,
+from .messages import (publish_status, record_message, record_qos, servo_qos,
                        stamp_to_ns, yaml_reply)
 from .parameters import check_overrides, declare_from_table, ParameterGuard
 from ..core.bases import DEFAULT_BASES
@@ -193,7 +193,7 @@ class ControllerNode(Node):
                              for topic in ('reference', 'tracking_error', 'feedforward')]
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
         self._encoder_sub = self.create_subscription(JointState, 'encoder', self._on_encoder,
-                                                     encoder_qos(self.mode),
+                                                     qos,
                                                      callback_group=group)
         if self.mode == 'realtime':
             self.poll = self._poll  # run_nodes serves it with poll_loop

@@ -18,41 +18,29 @@ import yaml
 
 from ..core.trials import TrialRecord
 
-__all__ = ['servo_qos', 'encoder_qos', 'ENCODER_QUEUE', 'record_qos', 'stamp_to_ns',
+__all__ = ['servo_qos', 'SERVO_QUEUE', 'record_qos', 'stamp_to_ns',
            'ns_to_stamp', 'record_message',
            'record_from_message', 'yaml_reply', 'publish_status']
+
+
+#: Realtime servo samples queued per reader (8 ms at 2 kHz): a controller that fell behind
+#: takes every encoder sample in order and answers the newest d; the plant takes every
+#: command that came since its last deadline (with d > 1, two may come back to back).
+SERVO_QUEUE = 16
 
 
 def servo_qos(mode):
     """
     Return the QoS of ``encoder`` and ``current_command``.
 
-    Lockstep must not lose a sample (reliable, a short queue); realtime wants the
-    newest sample and no retransmission of stale ones (best effort, depth 1).
+    Lockstep must not lose a sample (reliable, a short queue); realtime must not
+    retransmit stale ones (best effort) but keeps a queue of
+    :data:`SERVO_QUEUE`, so a reader that was busy loses nothing.
     """
     if mode == 'lockstep':
         return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10,
                           reliability=ReliabilityPolicy.RELIABLE)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1,
-                      reliability=ReliabilityPolicy.BEST_EFFORT)
-
-
-#: Realtime encoder samples queued for the controller (8 ms at 2 kHz): a controller that
-#: fell behind takes every sample in order and answers the newest.
-ENCODER_QUEUE = 16
-
-
-def encoder_qos(mode):
-    """
-    Return the QoS of ``encoder``.
-
-    As :func:`servo_qos`, but in realtime a queue of :data:`ENCODER_QUEUE`
-    samples: the controller records and steps through every sample that came
-    while it was busy (none is lost for learning) and answers only the newest.
-    """
-    if mode == 'lockstep':
-        return servo_qos(mode)
-    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=ENCODER_QUEUE,
+    return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=SERVO_QUEUE,
                       reliability=ReliabilityPolicy.BEST_EFFORT)
 
 

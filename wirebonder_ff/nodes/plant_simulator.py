@@ -51,7 +51,7 @@ from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import JointState
 
 from .executors import realtime_scheduling, run_node, take_with_info
-from .messages import encoder_qos, ns_to_stamp, publish_status, servo_qos, stamp_to_ns
+from .messages import ns_to_stamp, publish_status, servo_qos, stamp_to_ns
 from .parameters import check_overrides, declare_from_table, ParameterGuard
 from ..core.config import check_loop_delay, Config
 from ..core.loop_statistics import LoopStatistics
@@ -109,7 +109,7 @@ class PlantSimulatorNode(Node):
         # Publishers / subscriptions.
         servo = MutuallyExclusiveCallbackGroup()
         qos = servo_qos(self.mode)
-        self.encoder_pub = self.create_publisher(JointState, 'encoder', encoder_qos(self.mode))
+        self.encoder_pub = self.create_publisher(JointState, 'encoder', qos)
         self.clock_pub = self.create_publisher(Clock, 'clock', 10)
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
         self._command_sub = self.create_subscription(JointState, 'current_command',
