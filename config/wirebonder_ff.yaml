@@ -59,6 +59,7 @@ ilc_learner:
     model.motor_constant: 14.6   # N/A
     model.damping: 2.5           # N s/m
     model.delay_samples: 0       # samples, nominal input delay (set by identify)
+    model.current_loop_hz: 0.0   # Hz, nominal current-loop bandwidth, 0 = ideal (set by identify)
     ilc.initial: nominal         # nominal (F(theta_nom) r) | zero (feedback only)
     ilc.robust_filter: true      # robustness filter Q from the identified FRF
     ilc.robust_margin: 0.1

@@ -103,7 +103,8 @@ def test_identify_finds_mass_and_the_flexible_mode_of_the_machine():
     assert driver.learner.process_sensitivity(5e-4, driver.backend.gains).order == rigid + 2
     params = result.as_parameters()
     assert set(params) == {'model.mass', 'model.damping', 'model.flex_frequency_hz',
-                           'model.flex_damping', 'model.delay_samples'}
+                           'model.flex_damping', 'model.delay_samples', 'model.current_loop_hz'}
+    assert params['model.current_loop_hz'] == 0.0 == model.current_loop_hz
     assert params['model.delay_samples'] == 0 == result.delay_samples
     assert params['model.mass'] == model.mass and len(params['model.flex_damping']) == 1
     # Persisted with the learned state and restored.

@@ -189,7 +189,8 @@ def nominal_model_from(values, servo_rate_hz=None):
     values : dict
         Learner parameters (``model.mass`` [kg], ``model.motor_constant`` [N/A],
         ``model.damping`` [N s/m], ``model.flex_frequency_hz`` [Hz],
-        ``model.flex_damping`` [-]; the last two may be missing: rigid body).
+        ``model.flex_damping`` [-]; the last two may be missing: rigid body;
+        ``model.delay_samples``, ``model.current_loop_hz`` [Hz], missing: 0).
     servo_rate_hz : float, optional
         Sample rate of the model [Hz]; default 2000 Hz (the learner replaces it
         by the controller's rate where it matters).
@@ -211,7 +212,8 @@ def nominal_model_from(values, servo_rate_hz=None):
                         damping=values['model.damping'],
                         flex_frequency_hz=tuple(values.get('model.flex_frequency_hz', ())),
                         flex_damping=tuple(values.get('model.flex_damping', ())),
-                        delay_samples=values.get('model.delay_samples', 0), **rate)
+                        delay_samples=values.get('model.delay_samples', 0),
+                        current_loop_hz=values.get('model.current_loop_hz', 0.0), **rate)
 
 
 def task_from(values, prefix='task.'):

@@ -12,10 +12,10 @@ between them:
    and estimates the plant FRF ``P = Y / U`` from the command u to the encoder y
    at the excited lines, with its variance per line from the spread over the
    periods (module :mod:`wirebonder_ff.core.frf`).
-3. :func:`fit_nominal_model` (this module) fits ``m/Kf``, ``d/Kf`` and up to a
-   few flexible modes of the plant's form
-   (:class:`~wirebonder_ff.core.nominal.NominalModel`) to that FRF, weighted by
-   its inverse standard deviation.
+3. :func:`fit_nominal_model` (this module) fits ``m/Kf``, ``d/Kf``, up to a
+   few flexible modes, a first-order current-loop lag and an input delay of the
+   plant's form (:class:`~wirebonder_ff.core.nominal.NominalModel`) to that
+   FRF, weighted by its inverse standard deviation.
 
 :func:`identify` runs 2 and 3 and times them. Every refusal raises
 :class:`~wirebonder_ff.core.frf.IdentificationError` with the reason.
@@ -72,6 +72,12 @@ class IdentificationResult:
         Standard deviations from the Jacobian (``mass_over_kf``, ...).
     delay_samples : int
         Input delay of the model [samples].
+    current_loop_hz : float
+        Bandwidth of the fitted first-order current loop [Hz]; 0: none (the
+        lag did not lower the misfit enough to be kept).
+    cost : float
+        Weighted least-squares cost of the fit (sum of squared weighted
+        residuals) [-].
 
     """
 
@@ -90,6 +96,8 @@ class IdentificationResult:
     seconds: float = 0.0
     parameter_std: dict = field(default_factory=dict)
     delay_samples: int = 0
+    current_loop_hz: float = 0.0
+    cost: float = math.nan
 
     @property
     def mass(self):
@@ -108,7 +116,8 @@ class IdentificationResult:
                             flex_frequency_hz=tuple(f for f, _ in self.flex_modes),
                             flex_damping=tuple(z for _, z in self.flex_modes),
                             delay_samples=int(self.delay_samples),
-                            servo_rate_hz=1.0 / self.sample_time)
+                            servo_rate_hz=1.0 / self.sample_time,
+                            current_loop_hz=float(self.current_loop_hz))
 
     def as_parameters(self):
         """
@@ -119,13 +128,15 @@ class IdentificationResult:
         dict
             ``model.mass`` [kg], ``model.damping`` [N s/m] (with the configured
             Kf), ``model.flex_frequency_hz`` [Hz] and ``model.flex_damping`` [-]
-            (lists, possibly empty), ``model.delay_samples``.
+            (lists, possibly empty), ``model.delay_samples``,
+            ``model.current_loop_hz`` [Hz].
 
         """
         return {'model.mass': float(self.mass), 'model.damping': float(self.damping),
                 'model.flex_frequency_hz': [float(f) for f, _ in self.flex_modes],
                 'model.flex_damping': [float(z) for _, z in self.flex_modes],
-                'model.delay_samples': int(self.delay_samples)}
+                'model.delay_samples': int(self.delay_samples),
+                'model.current_loop_hz': float(self.current_loop_hz)}
 
     def as_dict(self):
         """Return the results.json entry ``identification``."""
@@ -133,22 +144,34 @@ class IdentificationResult:
                 'damping_over_kf': float(self.damping_over_kf),
                 'flex_modes': [{'frequency_hz': float(f), 'damping': float(z)}
                                for f, z in self.flex_modes],
+                'current_loop_hz': float(self.current_loop_hz),
                 'fit_error': float(self.fit_error), 'seconds': float(self.seconds)}
 
 
-def _model_frf(theta, n_modes, freqs, ts):
-    """ZOH FRF of the parametrised model; theta = [log a2, a1 / a2, (log wn, log z)...]."""
+def _first_mode(lag):
+    """Index of the first mode's parameter in theta (after the rigid body and the lag)."""
+    return 3 if lag else 2
+
+
+def _model_frf(theta, n_modes, freqs, ts, lag=False):
+    """
+    ZOH FRF of the parametrised model.
+
+    ``theta = [log a2, a1 / a2, (log wc if lag), (log wn, log z) per mode]``.
+    """
     a2 = math.exp(theta[0])
     a1 = theta[1] * a2
-    wns = [math.exp(theta[2 + 2 * i]) for i in range(n_modes)]
-    zetas = [math.exp(theta[3 + 2 * i]) for i in range(n_modes)]
-    ad, bd, cd, dd, _ = cont2discrete(_continuous(a2, a1, wns, zetas), ts, method='zoh')
+    k = _first_mode(lag)
+    wc = math.exp(theta[2]) if lag else 0.0
+    wns = [math.exp(theta[k + 2 * i]) for i in range(n_modes)]
+    zetas = [math.exp(theta[k + 1 + 2 * i]) for i in range(n_modes)]
+    ad, bd, cd, dd, _ = cont2discrete(_continuous(a2, a1, wns, zetas, wc), ts, method='zoh')
     return discrete_frequency_response((ad, bd, cd, dd), freqs, ts)
 
 
-def _fit(theta0, n_modes, freqs, g, weight, ts, bounds):
+def _fit(theta0, n_modes, freqs, g, weight, ts, bounds, lag=False):
     def residual(theta):
-        r = (_model_frf(theta, n_modes, freqs, ts) - g) * weight
+        r = (_model_frf(theta, n_modes, freqs, ts, lag) - g) * weight
         return np.concatenate([r.real, r.imag])
     sol = least_squares(residual, theta0, bounds=bounds, x_scale='jac', method='trf',
                         max_nfev=40 * (len(theta0) + 1))
@@ -163,15 +186,19 @@ def _smoothed_std(est, width=9):
     return g_abs * np.sqrt(np.maximum(rel, 1e-30))
 
 
-def fit_nominal_model(est, motor_constant, max_delay=3, **options):
+def fit_nominal_model(est, motor_constant, max_delay=3, current_loop=True, **options):
     """
     Fit the model with an integer input delay of 0 .. ``max_delay`` samples.
 
     For every candidate delay ``nd`` the measured FRF is advanced by it
-    (``P e^{j w Ts nd}``) and :func:`fit_rigid_and_modes` fits the rest; the fit
-    with the smallest weighted misfit (``chi2``) among those not refused wins.
-    A computational or drive delay is a pure phase lag ``w Ts nd`` that neither
-    the rigid body nor a flexible mode can mimic.
+    (``P e^{j w Ts nd}``) and :func:`fit_rigid_and_modes` fits the rest, without
+    and (``current_loop``) with a first-order current-loop lag; the lag is kept
+    when it lowers the weighted cost by more than ``order_gain`` (0.2) of it and
+    by more than 20, as a mode is. The fit with the smallest weighted misfit
+    (``chi2``) among those not refused wins. A computational or drive delay is a
+    pure phase lag ``w Ts nd`` that neither the rigid body nor a flexible mode
+    can mimic; a current loop of bandwidth ``fc`` lags by ``atan(f / fc)`` and
+    lowers the gain by ``1 / sqrt(1 + (f / fc)^2)``, which a delay does not.
 
     Parameters
     ----------
@@ -181,6 +208,8 @@ def fit_nominal_model(est, motor_constant, max_delay=3, **options):
         Configured Kf [N/A].
     max_delay : int
         Largest delay tried [samples], >= 0.
+    current_loop : bool
+        Also try the model with a current-loop lag.
     **options
         Passed to :func:`fit_rigid_and_modes`.
 
@@ -198,16 +227,24 @@ def fit_nominal_model(est, motor_constant, max_delay=3, **options):
     """
     best, first_error = None, None
     lag = np.exp(-2j * np.pi * np.asarray(est.frequencies, dtype=float) * est.sample_time)
+    gain = options.get('order_gain', 0.2)
     for nd in range(int(max_delay) + 1):
         shifted = replace(est, frf=np.asarray(est.frf) / lag ** nd)
-        try:
-            res = fit_rigid_and_modes(shifted, motor_constant, **options)
-        except IdentificationError as err:
-            # Report the zero-delay reason, unless it is only the symptom of a
-            # wrong delay (a low-frequency phase that is not a mass's).
-            if first_error is None or 'not that of a mass' in str(first_error):
-                first_error = err
+        fits = []
+        for with_lag in (False, True) if current_loop else (False,):
+            try:
+                fits.append(fit_rigid_and_modes(shifted, motor_constant,
+                                                current_loop=with_lag, **options))
+            except IdentificationError as err:
+                # Report the zero-delay reason, unless it is only the symptom of a
+                # wrong delay (a low-frequency phase that is not a mass's).
+                if first_error is None or 'not that of a mass' in str(first_error):
+                    first_error = err
+        if not fits:
             continue
+        res = fits[0]
+        if len(fits) == 2 and fits[0].cost - fits[1].cost > max(gain * fits[0].cost, 20.0):
+            res = fits[1]   # the lag pays for itself (one refused: the other is fits[0])
         if best is None or res.chi2 < best.chi2:
             res.delay_samples = nd
             best = res
@@ -219,9 +256,10 @@ def fit_nominal_model(est, motor_constant, max_delay=3, **options):
 
 
 def fit_rigid_and_modes(est, motor_constant, max_modes=3, min_snr=10.0, max_fit_error=0.1,
-                        order_gain=0.2, edge_fraction=0.03, min_zeta=1e-3, max_zeta=0.5):
+                        order_gain=0.2, edge_fraction=0.03, min_zeta=1e-3, max_zeta=0.5,
+                        current_loop=False):
     """
-    Fit m/Kf, d/Kf and up to ``max_modes`` flexible modes to a measured FRF.
+    Fit m/Kf, d/Kf, up to ``max_modes`` flexible modes (and a current loop) to a FRF.
 
     The model is the ZOH discretisation of the plant's form (see
     :class:`~wirebonder_ff.core.nominal.NominalModel`), so the half-sample hold
@@ -238,6 +276,12 @@ def fit_rigid_and_modes(est, motor_constant, max_modes=3, min_snr=10.0, max_fit_
     ``1 / (2 zeta)``, and a refit of all parameters. A mode is kept only when
     it lowers the weighted cost by more than ``order_gain`` of it and by more
     than 20 (ten times what two free parameters remove from pure noise).
+
+    With ``current_loop`` the model has a first-order current-loop lag
+    ``wc / (s + wc)`` in front of the rigid body: after the rigid fit ``wc``
+    starts from the residual ``P_rigid / P ~ 1 + j w / wc`` over the upper half
+    of the band (bounded to 0.1 .. 100 x the band's top), and is refined with
+    the rigid body before the modes are added.
 
     Parameters
     ----------
@@ -257,6 +301,8 @@ def fit_rigid_and_modes(est, motor_constant, max_modes=3, min_snr=10.0, max_fit_
         Refuse a mode within this fraction of the band's width of its edges.
     min_zeta, max_zeta : float
         Bounds of the mode damping.
+    current_loop : bool
+        Fit a first-order current-loop lag too.
 
     Returns
     -------
@@ -276,14 +322,17 @@ def fit_rigid_and_modes(est, motor_constant, max_modes=3, min_snr=10.0, max_fit_
     band = (freqs[0], freqs[-1])
     wn_bounds = (2.0 * np.pi * 0.5 * band[0], 2.0 * np.pi * 0.5 / ts * 0.999)
     sol = _fit(theta, 0, freqs, g, weight, ts, (lo_b, hi_b))
+    if current_loop:
+        sol, lo_b, hi_b = _lag_start(sol, est, weight, (lo_b, hi_b))
     (sol, n), costs = _add_modes(est, sol, weight, (lo_b, hi_b), wn_bounds, max_modes,
-                                 order_gain, (min_zeta, max_zeta))
+                                 order_gain, (min_zeta, max_zeta), current_loop)
     theta = sol.x
-    model = _model_frf(theta, n, freqs, ts)
+    model = _model_frf(theta, n, freqs, ts, current_loop)
     good = est.snr >= 10.0
     fit_error = float(np.sqrt(np.mean(np.abs(model[good] - g[good]) ** 2
                                       / np.abs(g[good]) ** 2)))
-    modes = sorted((math.exp(theta[2 + 2 * i]) / (2.0 * np.pi), math.exp(theta[3 + 2 * i]))
+    k = _first_mode(current_loop)
+    modes = sorted((math.exp(theta[k + 2 * i]) / (2.0 * np.pi), math.exp(theta[k + 1 + 2 * i]))
                    for i in range(n))
     _check_fit(modes, band, edge_fraction, fit_error, max_fit_error)
     a2 = math.exp(theta[0])
@@ -293,7 +342,9 @@ def fit_rigid_and_modes(est, motor_constant, max_modes=3, min_snr=10.0, max_fit_
         mass_over_kf=a2, damping_over_kf=float(theta[1] * a2), flex_modes=modes,
         fit_error=fit_error, frequencies=freqs, frf=g, frf_std=np.asarray(est.frf_std),
         model_frf=model, motor_constant=float(motor_constant), sample_time=ts, chi2=chi2,
-        order_costs=costs, parameter_std=_parameter_std(sol, modes, chi2))
+        order_costs=costs, parameter_std=_parameter_std(sol, modes, chi2, current_loop),
+        current_loop_hz=math.exp(theta[2]) / (2.0 * np.pi) if current_loop else 0.0,
+        cost=2.0 * sol.cost)
 
 
 def _checked_frf(est, motor_constant, min_snr):
@@ -329,7 +380,31 @@ def _rigid_start(freqs, g, ts):
     return theta, lo_b, hi_b
 
 
-def _add_modes(est, sol, weight, rigid_bounds, wn_bounds, max_modes, order_gain, zeta_bounds):
+def _lag_start(sol, est, weight, rigid_bounds):
+    """
+    Add the current-loop lag to a rigid fit and refit; return ``(sol, lo_b, hi_b)``.
+
+    ``wc`` starts from ``P_rigid / P ~ 1 + j w / wc`` (median over the upper half
+    of the band where the SNR is 10 or more and the phase lags), else at twice the
+    band's top.
+    """
+    freqs = np.asarray(est.frequencies, dtype=float)
+    g = np.asarray(est.frf, dtype=complex)
+    ts = est.sample_time
+    w = 2.0 * np.pi * freqs
+    ratio = _model_frf(sol.x, 0, freqs, ts) / g
+    upper = (freqs >= 0.5 * freqs[-1]) & (est.snr >= 10.0) & (ratio.imag > 0.0)
+    w_top = w[-1]
+    wc0 = float(np.median(w[upper] / ratio.imag[upper])) if np.any(upper) else 2.0 * w_top
+    lo_b = list(rigid_bounds[0][:2]) + [math.log(0.1 * w_top)]
+    hi_b = list(rigid_bounds[1][:2]) + [math.log(100.0 * w_top)]
+    theta = np.concatenate([sol.x[:2], [math.log(wc0)]])
+    theta = np.clip(theta, np.array(lo_b) + 1e-9, np.array(hi_b) - 1e-9)
+    return _fit(theta, 0, freqs, g, weight, ts, (lo_b, hi_b), lag=True), lo_b, hi_b
+
+
+def _add_modes(est, sol, weight, rigid_bounds, wn_bounds, max_modes, order_gain, zeta_bounds,
+               lag=False):
     """
     Add flexible modes one at a time while each lowers the cost enough.
 
@@ -345,15 +420,16 @@ def _add_modes(est, sol, weight, rigid_bounds, wn_bounds, max_modes, order_gain,
     min_zeta, max_zeta = zeta_bounds
     best = (sol, 0)
     costs = [2.0 * sol.cost]
+    k = _first_mode(lag)
     for n in range(1, int(max_modes) + 1):
         prev_sol, prev_n = best
         if prev_n != n - 1:
             break
-        model = _model_frf(prev_sol.x, prev_n, freqs, ts)
+        model = _model_frf(prev_sol.x, prev_n, freqs, ts, lag)
         dev = np.abs(g / model)
         # Peak of the deviation where the data are good (SNR >= 3).
         dev = np.where(est.snr >= 3.0, dev, 0.0)
-        known = [math.exp(prev_sol.x[2 + 2 * i]) / (2 * np.pi) for i in range(prev_n)]
+        known = [math.exp(prev_sol.x[k + 2 * i]) / (2 * np.pi) for i in range(prev_n)]
         for fk in known:  # not the same mode twice
             dev = np.where(np.abs(freqs - fk) < 0.05 * fk, 0.0, dev)
         # Only where the misfit is significant (running mean of the squared
@@ -368,7 +444,7 @@ def _add_modes(est, sol, weight, rigid_bounds, wn_bounds, max_modes, order_gain,
         bounds = (lo_b + [math.log(wn_lo), math.log(min_zeta)] * n,
                   hi_b + [math.log(wn_hi), math.log(max_zeta)] * n)
         theta = np.clip(theta, np.array(bounds[0]) + 1e-9, np.array(bounds[1]) - 1e-9)
-        sol = _fit(theta, n, freqs, g, weight, ts, bounds)
+        sol = _fit(theta, n, freqs, g, weight, ts, bounds, lag)
         cost = 2.0 * sol.cost
         costs.append(cost)
         if costs[-2] - cost > max(order_gain * costs[-2], 20.0):
@@ -391,7 +467,7 @@ def _check_fit(modes, band, edge_fraction, fit_error, max_fit_error):
             'more modes?)')
 
 
-def _parameter_std(sol, modes, chi2):
+def _parameter_std(sol, modes, chi2, lag=False):
     """Return the parameter standard deviations from the Jacobian (empty if singular)."""
     theta = sol.x
     a2 = math.exp(theta[0])
@@ -402,8 +478,11 @@ def _parameter_std(sol, modes, chi2):
         sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
         pstd['mass_over_kf'] = float(a2 * sd[0])
         pstd['damping_over_kf'] = float(math.hypot(a2 * sd[1], theta[1] * a2 * sd[0]))
+        k = _first_mode(lag)
+        if lag:
+            pstd['current_loop_hz'] = float(math.exp(theta[2]) / (2.0 * np.pi) * sd[2])
         for i, (fk, zk) in enumerate(modes):
-            pstd[f'mode{i}_frequency_hz'] = float(fk * sd[2 + 2 * i])
+            pstd[f'mode{i}_frequency_hz'] = float(fk * sd[k + 2 * i])
     except np.linalg.LinAlgError:
         pass
     return pstd

@@ -264,4 +264,5 @@ def identification_from_state(arr, header):
         chi2=math.nan if chi2 is None else float(chi2),
         seconds=float(header.get('seconds', 0.0)),
         delay_samples=int(header.get('delay_samples', 0)),
+        current_loop_hz=float(header.get('current_loop_hz', 0.0)),
         parameter_std=dict(header.get('parameter_std') or {}))

@@ -1,13 +1,15 @@
 """
-The learner's nominal linear model: rigid body times flexible-mode factors.
+The learner's nominal linear model: current loop, rigid body, flexible-mode factors.
 
-``P(s) = Kf / (m s^2 + d s) * prod_i wn_i^2 / (s^2 + 2 zeta_i wn_i s + wn_i^2)``
-from the force-producing current [A] to the encoder position [m]: the form of
-:func:`wirebonder_ff.core.plant.continuous_model` (encoder = motor position
-through the mode), with any number of modes in series. With no modes it is the
-rigid-body model of :class:`~wirebonder_ff.core.plant_parameters.PlantParameters`; with one
-it equals the plant's flexible model exactly. ZOH-discretised at the servo rate
-like the plant.
+``P(s) = wc / (s + wc) * Kf / (m s^2 + d s) * prod_i wn_i^2 / (s^2 + 2 zeta_i wn_i s +
+wn_i^2)`` from the force-producing current command [A] to the encoder position
+[m]: the form of :func:`wirebonder_ff.core.plant.continuous_model` (a first-order
+current loop of bandwidth ``wc = 2 pi current_loop_hz``, the encoder = motor
+position through the mode), with any number of modes in series. With no modes
+and no current loop it is the rigid-body model of
+:class:`~wirebonder_ff.core.plant_parameters.PlantParameters`; with one mode and
+the plant's current loop it equals the plant's linear model exactly.
+ZOH-discretised at the servo rate like the plant.
 """
 
 from dataclasses import dataclass
@@ -41,6 +43,9 @@ class NominalModel:
     delay_samples : int
         Input (transport) delay [samples], >= 0: ``z^-delay`` in front of the
         ZOH model.
+    current_loop_hz : float
+        -3 dB bandwidth of a first-order current loop ``wc / (s + wc)`` in
+        front of the rigid body [Hz], >= 0; 0: an ideal current loop.
 
     """
 
@@ -51,6 +56,7 @@ class NominalModel:
     flex_damping: tuple = ()
     servo_rate_hz: float = 2000.0
     delay_samples: int = 0
+    current_loop_hz: float = 0.0
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
@@ -72,6 +78,10 @@ class NominalModel:
         for z in zetas:
             if not (math.isfinite(z) and z > 0.0):
                 raise ValueError(f'flex_damping = {z!r} must be finite and > 0')
+        if not (math.isfinite(self.current_loop_hz) and self.current_loop_hz >= 0.0):
+            raise ValueError(f'current_loop_hz = {self.current_loop_hz!r} must be finite and '
+                             '>= 0 (0: ideal)')
+        object.__setattr__(self, 'current_loop_hz', float(self.current_loop_hz))
         if int(self.delay_samples) != self.delay_samples or not 0 <= self.delay_samples <= 100:
             raise ValueError(f'delay_samples = {self.delay_samples!r} must be an integer in '
                              '[0, 100]')
@@ -87,7 +97,8 @@ class NominalModel:
         Parameters
         ----------
         params : wirebonder_ff.core.plant_parameters.PlantParameters
-            Its flexible mode (if ``flex_frequency_hz > 0``) becomes the only mode.
+            Its flexible mode (if ``flex_frequency_hz > 0``) becomes the only mode,
+            its ``current_loop_bandwidth_hz`` the current loop.
 
         Returns
         -------
@@ -100,7 +111,8 @@ class NominalModel:
                    damping=params.damping,
                    flex_frequency_hz=(params.flex_frequency_hz,) if modes else (),
                    flex_damping=(params.flex_damping,) if modes else (),
-                   servo_rate_hz=params.servo_rate_hz)
+                   servo_rate_hz=params.servo_rate_hz,
+                   current_loop_hz=params.current_loop_bandwidth_hz)
 
     @property
     def sample_time(self):
@@ -131,12 +143,13 @@ class NominalModel:
         tuple of numpy.ndarray
             ``(A, B, C, D)``; states ``[position, velocity]`` then, per mode,
             ``[its output, its rate]`` (mode i is driven by the output of mode
-            i - 1, the first by the motor position); output the last position.
+            i - 1, the first by the motor position), then the applied current
+            [A] when ``current_loop_hz > 0``; output the last position.
 
         """
         return _continuous(self.mass_over_kf, self.damping_over_kf,
                            [2.0 * math.pi * f for f in self.flex_frequency_hz],
-                           self.flex_damping)
+                           self.flex_damping, 2.0 * math.pi * self.current_loop_hz)
 
     def discrete(self):
         """ZOH model ``(Ad, Bd, Cd, Dd)`` at the servo rate, the delay as shift states last."""
@@ -173,8 +186,12 @@ class NominalModel:
         return discrete_frequency_response(self.discrete(), frequencies_hz, self.sample_time)
 
 
-def _continuous(a2, a1, wns, zetas):
-    """State space of ``1 / (a2 s^2 + a1 s) * prod wn^2 / (s^2 + 2 z wn s + wn^2)``."""
+def _continuous(a2, a1, wns, zetas, wc=0.0):
+    """
+    State space of ``wc / (s + wc) / (a2 s^2 + a1 s) * prod wn^2 / (s^2 + 2 z wn s + wn^2)``.
+
+    ``wc`` [rad/s] = 0 leaves the current-loop factor out (an ideal loop).
+    """
     n = 2 + 2 * len(wns)
     a = np.zeros((n, n))
     a[0, 1] = 1.0
@@ -189,6 +206,10 @@ def _continuous(a2, a1, wns, zetas):
         a[k + 1, k + 1] = -2.0 * z * wn
     c = np.zeros((1, n))
     c[0, n - 2] = 1.0
+    if wc > 0.0:  # the applied current i' = wc (x - i) drives the rigid body
+        a = np.block([[a, b], [np.zeros((1, n)), np.array([[-wc]])]])
+        b = np.vstack([np.zeros((n, 1)), [[wc]]])
+        c = np.hstack([c, [[0.0]]])
     return a, b, c, np.zeros((1, 1))
 
 

@@ -199,6 +199,8 @@ PARAMETERS = {
            'frequency', 1e-6, 10.0, max_length=8),
         _p('model.delay_samples', 0, 'nominal input (computational and drive) delay '
            '[samples] (set by identify)', 0, 100),
+        _p('model.current_loop_hz', 0.0, 'nominal first-order current-loop bandwidth [Hz] '
+           '(0 = ideal current loop; set by identify)', 0.0, 1e6),
         _p('ilc.initial', 'nominal', 'first NOILC trial of a fresh learner: nominal (the '
            "model's rigid-body feedforward (d/Kf) v + (m/Kf) a) or zero (feedback only)",
            choices=('nominal', 'zero')),
