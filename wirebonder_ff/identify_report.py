@@ -5,8 +5,8 @@ The identification step of ``reproduce`` and its Bode figure.
 excitation trials, FRF and fit: ``OfflineDriver.identify`` offline, the
 ``/ilc_learner/identify`` service through the node set) and returns the
 results.json entry ``identification`` {mass_over_kf, damping_over_kf,
-flex_modes: [{frequency_hz, damping}], fit_error, seconds} with the truth it is
-compared to, plus the data of the Bode figure. The identified model is the
+flex_modes: [{frequency_hz, damping}], current_loop_hz, fit_error, seconds} with the truth
+it is compared to, plus the data of the Bode figure. The identified model is the
 learner's from then on: the paper's experiment runs on it.
 
 :func:`fig_bode` draws the measured plant FRF with its 95 % confidence band,
@@ -37,7 +37,8 @@ BODE_FIGURE = ('fig_identification_bode.png',
                'the out-and-back multisine excitation (95 % confidence band), the fitted '
                'nominal model and the simulated truth (its linear part).')
 
-_KEYS = ('mass_over_kf', 'damping_over_kf', 'flex_modes', 'fit_error', 'seconds')
+_KEYS = ('mass_over_kf', 'damping_over_kf', 'flex_modes', 'current_loop_hz', 'fit_error',
+         'seconds')
 
 
 def identification_step(config, driver, progress):
@@ -71,7 +72,8 @@ def identification_step(config, driver, progress):
     truth = {'mass_over_kf': p.mass / p.motor_constant,
              'damping_over_kf': p.damping / p.motor_constant,
              'flex_modes': ([{'frequency_hz': p.flex_frequency_hz, 'damping': p.flex_damping}]
-                            if p.flex_frequency_hz > 0.0 else [])}
+                            if p.flex_frequency_hz > 0.0 else []),
+             'current_loop_hz': p.current_loop_bandwidth_hz}
     try:
         out = dict(driver.identify())
     except (IdentificationError, LearningError) as err:
@@ -121,7 +123,9 @@ def identified_model(config, summary):
     return NominalModel(mass=kf * summary['mass_over_kf'], motor_constant=kf,
                         damping=kf * summary['damping_over_kf'],
                         flex_frequency_hz=tuple(m['frequency_hz'] for m in modes),
-                        flex_damping=tuple(m['damping'] for m in modes), servo_rate_hz=rate)
+                        flex_damping=tuple(m['damping'] for m in modes), servo_rate_hz=rate,
+                        delay_samples=int(summary.get('delay_samples') or 0),
+                        current_loop_hz=float(summary.get('current_loop_hz') or 0.0))
 
 
 def bode_signals(bode):
