@@ -19,7 +19,7 @@ plant_simulator:
     flex_damping: 0.05
     servo_rate_hz: 2000.0        # Hz
     mode: lockstep               # lockstep | realtime
-    servo.delay_samples: 1       # loop delay y_k -> its command applied (realtime: >= 1)
+    servo.delay_samples: 2       # loop delay y_k -> its command applied (realtime: >= 1)
     seed: 1
     publish_clock: true
     diagnostics_period: 1.0      # s
@@ -31,7 +31,7 @@ controller:
   ros__parameters:
     servo_rate_hz: 2000.0        # Hz, must equal the plant's
     mode: lockstep               # lockstep | realtime, must equal the plant's
-    servo.delay_samples: 1       # samples, must equal the plant's
+    servo.delay_samples: 2       # samples, must equal the plant's
     feedback.kp: 2842.446        # A/m   (60 Hz bandwidth, lead ratio 3)
     feedback.ki: 107157.69       # A/(m s)
     feedback.kd: 20.10619        # A s/m

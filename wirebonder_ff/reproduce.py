@@ -249,8 +249,8 @@ TARGETS = (
     _Target('fit_speed', 'Wiener fit at N = 1e5 (benchmarks)', '<= 2 s', None, None, None),
     _Target('lockstep_rate', 'lockstep loop through topics (ROS tests)',
             '>= 70 % of raw rclpy rate', None, None, None),
-    _Target('realtime_misses', 'realtime loop, 1 kHz, 3 processes (ROS tests)',
-            '<= 0.5 % missed', None, None, None),
+    _Target('realtime_misses', 'realtime loop, 1 and 2 kHz, node set (benchmarks)',
+            '<= 1.1 x plain-rclpy floor', None, None, None),
 )
 
 

@@ -103,9 +103,9 @@ PARAMETERS = {
         _p('delay_samples', 0, 'transport delay of the command inside the drive [samples]',
            0, 1000),
         _p('servo_rate_hz', 2000.0, 'servo (sample) rate [Hz]', 10.0, 1e5),
-        _p('servo.delay_samples', 1, 'loop delay d from y_k to the application of its '
-           'command [samples] (equal in plant_simulator and controller; realtime needs >= 1)',
-           0, 100),
+        _p('servo.delay_samples', 2, 'loop delay d from y_k to the application of its '
+           'command [samples] (equal in plant_simulator and controller; realtime needs >= 1: '
+           'the command has d periods to arrive)', 0, 100),
         _p('mode', 'lockstep', 'lockstep (deterministic) or realtime (wall clock)',
            choices=_MODES),
         _p('seed', 1, 'seed of the encoder noise', 0, 2 ** 31 - 1),
@@ -121,9 +121,9 @@ PARAMETERS = {
     'controller': (
         _p('servo_rate_hz', 2000.0, 'servo rate [Hz], equal to the plant', 10.0, 1e5),
         _p('mode', 'lockstep', 'lockstep or realtime, equal to the plant', choices=_MODES),
-        _p('servo.delay_samples', 1, 'loop delay d from y_k to the application of its '
-           'command [samples] (equal in plant_simulator and controller; realtime needs >= 1)',
-           0, 100),
+        _p('servo.delay_samples', 2, 'loop delay d from y_k to the application of its '
+           'command [samples] (equal in plant_simulator and controller; realtime needs >= 1: '
+           'the command has d periods to arrive)', 0, 100),
         _p('feedback.kp', 2842.446, 'PID proportional gain [A/m]', 0.0, 1e9),
         _p('feedback.ki', 107157.69, 'PID integral gain [A/(m s)]', 0.0, 1e12),
         _p('feedback.kd', 20.10619, 'PID derivative gain [A s/m]', 0.0, 1e6),
