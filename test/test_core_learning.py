@@ -85,7 +85,9 @@ def test_the_offline_learner_uses_the_configured_bad_sample_fraction(fraction, s
 
 
 def test_from_parameters_builds_what_the_constructor_builds():
-    config = small_config(learner=LEARNER)
+    # From the nominal feedforward: a feedback-only first trial of the whole default
+    # task passes the error limit at the default loop delay 2.
+    config = small_config(learner={**LEARNER, 'ilc.initial': 'nominal'})
     values = config['ilc_learner']
     built = FeedforwardLearner.from_parameters(values, divergence_factor=math.inf)
     assert built.divergence_factor == math.inf and built.max_bad_fraction == 0.2

@@ -135,8 +135,12 @@ def test_a_drive_delay_is_identified_and_taken_into_sp_hat():
 
 
 def test_a_refused_fit_keeps_the_model_and_the_filter_uses_the_measured_frf():
-    # A delay and an (unreasonably) strict misfit bound: the fit is refused.
-    driver = _driver(plant={'delay_samples': 1}, learner={'identify.max_fit_error': 1e-4})
+    # A delay and an (unreasonably) strict misfit bound: the fit is refused. At the loop
+    # delay 1 (measured there: at 2 the lighter damped loop leaves NOILC's own f ringing
+    # in the end window, 1-10 % of its peak, so "near zero" below would not hold).
+    driver = _driver(plant={'delay_samples': 1, 'servo.delay_samples': 1},
+                     learner={'identify.max_fit_error': 1e-4},
+                     controller={**SHORT_TASK, 'servo.delay_samples': 1})
     before = driver.learner.nominal_model
     with pytest.raises(IdentificationError, match='does not fit'):
         driver.learner.identify(driver.backend)

@@ -96,7 +96,9 @@ def test_filter_meets_the_margin_and_plain_noilc_does_not():
 @pytest.mark.slow
 def test_filtered_noilc_converges_where_plain_noilc_does_not():
     est = measured_frf()
-    cfg = small_config(TWO_MOVES, FLEX)
+    # The loop of the FRF and of SP_hat here: no delay (servo.delay_samples 0, lockstep).
+    cfg = small_config({**TWO_MOVES, 'servo.delay_samples': 0},
+                       {**FLEX, 'servo.delay_samples': 0})
     nominal = NominalModel.from_plant_parameters(cfg.nominal_model)
     q = design_robustness_filter(est, nominal, cfg.gains, 1e-6)
     sp = ProcessSensitivity.from_nominal(nominal, cfg.gains)

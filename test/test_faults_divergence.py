@@ -3,7 +3,7 @@ Diverging NOILC: a badly wrong nominal model; the divergence guard rolls back an
 
 Found offline first (the core: SimulationBackend + FeedforwardLearner, the short task,
 10 mm error limit unless said, from feedback only: ``ilc.initial: zero``, loop delay
-``servo.delay_samples: 0``; at the default d = 1 the 0.1 x model's SP_hat (the gains
+``servo.delay_samples: 0``; at d = 1 (and the default 2) the 0.1 x model's SP_hat (the gains
 with a model ten times too light, plus z^-1) is an unstable closed loop, which the
 learner refuses before any trial, and 4 x with the 2 mm limit aborts one trial
 earlier; the guard is what is tested here, not the delay): with the

@@ -39,15 +39,19 @@ class CoreBackend:
         ``on_trial(index)`` before each trial (0-based), e.g. to inspect the state file.
     controller : dict, optional
         Controller parameters of the core's closed loop besides the short task.
+    plant : dict, optional
+        Plant parameters of the core's closed loop.
     field : str
         ``lost`` or ``rejected`` (samples without a measurement), or ``late``
         (commands the plant did not apply: corrected for, not refused).
 
     """
 
-    def __init__(self, lost_fraction=0.0, on_trial=None, controller=None, field='lost'):
+    def __init__(self, lost_fraction=0.0, on_trial=None, controller=None, field='lost',
+                 plant=None):
         self.core = SimulationBackend(config_from_dict(
-            {'controller': {'ros__parameters': dict(SHORT_TASK, **(controller or {}))}}))
+            {'controller': {'ros__parameters': dict(SHORT_TASK, **(controller or {}))},
+             'plant_simulator': {'ros__parameters': dict(plant or {})}}))
         self.sample_time = self.core.sample_time
         self.gains = self.core.gains
         self.settle_samples = self.core.settle_samples
@@ -173,7 +177,8 @@ def test_a_state_file_with_our_tag_but_a_malformed_header_is_moved_aside(tmp_pat
 
 def test_a_failed_run_ilc_reports_its_trials_and_events(tmp_path):
     with ros_context() as ros:
-        backend = CoreBackend(controller={'error_limit': 0.01})
+        loop = {'servo.delay_samples': 0}  # as test_faults_divergence (its docstring)
+        backend = CoreBackend(controller={'error_limit': 0.01, **loop}, plant=loop)
         node = learner_node(ros, tmp_path, backend, ilc__trials=12, ilc__initial='zero',
                             model__mass=4.0 * 0.93)  # diverges (test_faults_divergence)
         client = NodeClient(ros)

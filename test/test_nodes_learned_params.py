@@ -41,7 +41,7 @@ def test_controller_starts_with_the_learned_params_file(tmp_path, namespace):
                            'feedforward.phi': phi}, client.logs()
             # The model feedforward acts on the reference previewed by the loop delay.
             delay = client.get_parameters('controller', ['servo.delay_samples'])
-            assert delay == {'servo.delay_samples': 1}  # the default: the preview is on
+            assert delay == {'servo.delay_samples': 2}  # the default: the preview is on
             records = client.collect_records()
             rec = client.run_trial(records)
             assert rec.meta['trial_id'] == 1 and rec.meta['feedforward'] == 'wiener'

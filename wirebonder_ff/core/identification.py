@@ -186,9 +186,10 @@ def _smoothed_std(est, width=9):
     return g_abs * np.sqrt(np.maximum(rel, 1e-30))
 
 
-def fit_nominal_model(est, motor_constant, max_delay=3, current_loop=True, **options):
+def fit_nominal_model(est, motor_constant, max_delay=3, current_loop=True, min_delay=0,
+                      **options):
     """
-    Fit the model with an integer input delay of 0 .. ``max_delay`` samples.
+    Fit the model with an integer input delay of ``min_delay`` .. ``max_delay`` samples.
 
     For every candidate delay ``nd`` the measured FRF is advanced by it
     (``P e^{j w Ts nd}``) and :func:`fit_rigid_and_modes` fits the rest, without
@@ -208,6 +209,9 @@ def fit_nominal_model(est, motor_constant, max_delay=3, current_loop=True, **opt
         Configured Kf [N/A].
     max_delay : int
         Largest delay tried [samples], >= 0.
+    min_delay : int
+        Smallest delay tried [samples] (the loop delay d: the FRF from the
+        command to y cannot have less).
     current_loop : bool
         Also try the model with a current-loop lag.
     **options
@@ -228,7 +232,7 @@ def fit_nominal_model(est, motor_constant, max_delay=3, current_loop=True, **opt
     best, first_error = None, None
     lag = np.exp(-2j * np.pi * np.asarray(est.frequencies, dtype=float) * est.sample_time)
     gain = options.get('order_gain', 0.2)
-    for nd in range(int(max_delay) + 1):
+    for nd in range(int(min_delay), int(max_delay) + 1):
         shifted = replace(est, frf=np.asarray(est.frf) / lag ** nd)
         fits = []
         for with_lag in (False, True) if current_loop else (False,):

@@ -64,6 +64,9 @@ IDENTIFY_PARAMETERS = ('identify.band_hz', 'identify.period_samples', 'identify.
                        'identify.peak_fraction', 'identify.knee_hz', 'identify.velocity',
                        'identify.i_max', 'identify.max_modes', 'identify.max_fit_error')
 
+#: Largest input delay of the drive itself that identification tries [samples].
+MAX_DRIVE_DELAY = 3
+
 #: Largest predicted excitation velocity relative to the move's velocity.
 MAX_VELOCITY_RATIO = 0.9
 
@@ -190,9 +193,11 @@ def run_identification(backend, settings, model, gains=None, progress=None):
         if progress is not None:
             progress(j, rec)
     t0 = time.perf_counter()
-    options = {'max_modes': int(settings['identify.max_modes']),
-               'max_fit_error': settings['identify.max_fit_error']}
     loop = int(getattr(backend, 'delay_samples', 0))
+    # The drive may add up to MAX_DRIVE_DELAY samples to the loop delay d.
+    options = {'max_modes': int(settings['identify.max_modes']),
+               'max_fit_error': settings['identify.max_fit_error'],
+               'min_delay': loop, 'max_delay': loop + MAX_DRIVE_DELAY}
     design = plans[0].design
     records_used, est = records, None
     late = sum(int(np.count_nonzero(rec.u_applied != rec.u)) for rec in records)
