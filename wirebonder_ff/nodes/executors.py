@@ -93,7 +93,7 @@ def take_with_info(subscription):
 STARVED_TURNS = 5
 
 
-def poll_loop(nodes, executor, spin_period=0.02, spin_margin=2e-4, spin_budget=5e-4):
+def poll_loop(nodes, executor, spin_period=0.02, spin_margin=5e-5, spin_budget=5e-4):
     """
     Serve realtime servo paths from a wait set of their own, the executor in between.
 
