@@ -30,6 +30,7 @@ from .config import nominal_model_from
 from .correction import bad_fraction, corrected_error
 from .feedforward import FeedforwardSpec
 from .feedforward_models import DEFAULT_CANDIDATES
+from .friction import estimate_friction, FrictionNoilc
 from .identify_run import (identification_from_state, identification_state,
                            identify_settings as _identify_settings)
 from .ilc_bf import IlcBfResult
@@ -51,7 +52,7 @@ _PARAMETERS = {'wf_relative': 'ilc.wf_relative', 'we': 'ilc.we',
                'divergence_factor': 'ilc.divergence_factor', 'candidates': 'fit.candidates',
                'initial': 'ilc.initial',
                'robust_filter': 'ilc.robust_filter', 'robust_margin': 'ilc.robust_margin',
-               'robust_k_std': 'ilc.robust_k_std'}
+               'robust_k_std': 'ilc.robust_k_std', 'friction_model': 'ilc.friction_model'}
 
 
 @dataclass
@@ -71,6 +72,8 @@ class _NoilcRun:
     skipped: int = 0
     robustness: object = None  # RobustnessFilter applied after every update, or None
     gains: object = None  # the controller's PidGains
+    friction: object = None  # FrictionEstimate of the first trial, or None
+    friction_solver: object = None  # FrictionNoilc on run.solver, or None
 
     def report(self, j, rec):
         if self.progress is not None:
@@ -118,7 +121,8 @@ class FeedforwardLearner(MachineSteps, FitSteps):
     def __init__(self, nominal_model, *, wf_relative=1e-6, we=1.0, grid_points=24,
                  ilc_bf_w_relative=1e-8, max_bad_fraction=0.01, divergence_factor=2.0,
                  max_rollbacks=3, candidates=None, initial='nominal', robust_filter=True,
-                 robust_margin=0.1, robust_k_std=3.0, identify_settings=None):
+                 robust_margin=0.1, robust_k_std=3.0, identify_settings=None,
+                 friction_model=True):
         self.candidates = tuple(DEFAULT_CANDIDATES if candidates is None else candidates)
         if not isinstance(nominal_model, NominalModel):
             nominal_model = NominalModel.from_plant_parameters(nominal_model)
@@ -127,6 +131,8 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         self.nominal_model = nominal_model
         self.initial = initial
         self.robust_filter = bool(robust_filter)
+        self.friction_model = bool(friction_model)
+        self.friction = None  # FrictionEstimate of the last run_ilc (diagnostics)
         self.robust_margin = float(robust_margin)
         self.robust_k_std = float(robust_k_std)
         self.identify_settings = identify_settings or _identify_settings({})
@@ -389,9 +395,39 @@ class FeedforwardLearner(MachineSteps, FitSteps):
                                     f'best {run.best_rms:.3g} m')
             return
         # Late commands: learn from the error the trial would have had with them on time.
-        run.f = self._filtered(run, run.solver.update(corrected_error(rec, run.sp), rec.f).f)
+        error = corrected_error(rec, run.sp)
+        friction = self._friction_solver(run, rec)
+        step = run.solver.update(error, rec.f) if friction is None else \
+            friction.update(error, rec.f, rec.y, run.sp.sample_time)
+        run.f = self._filtered(run, step.f)
         self.next_feedforward = run.f
         run.report(j, rec)  # after the update: a saved state includes it
+
+    def _friction_solver(self, run, rec):
+        """
+        Return the NOILC update through the friction along the trial, or None (LTI).
+
+        The friction is estimated once per call, from its first learned trial
+        (:func:`~.friction.estimate_friction`); it is used when significant.
+        """
+        if not self.friction_model:
+            return None
+        if run.friction is None:
+            delay = self.delay_samples + self.nominal_model.delay_samples
+            run.friction = estimate_friction(rec.y, rec.u_applied, run.sp.sample_time, delay)
+            self.friction = run.friction
+            if run.friction.significant:
+                self.events.append(
+                    f'Coulomb friction found: F_c/Kf {run.friction.coulomb_over_kf:.4g} A, '
+                    f'v_s {run.friction.smoothing_velocity:.3g} m/s; NOILC learns through '
+                    'it (time-varying model)')
+        if not run.friction.significant:
+            return None
+        if run.friction_solver is None or run.friction_solver.solver is not run.solver:
+            nominal = replace(self.nominal_model, servo_rate_hz=1.0 / run.sp.sample_time)
+            run.friction_solver = FrictionNoilc(nominal, run.gains, self.delay_samples,
+                                                run.friction, run.solver)
+        return run.friction_solver
 
     def _record_rms(self, run, rms):
         run.rms.append(rms)

@@ -206,6 +206,9 @@ PARAMETERS = {
            choices=('nominal', 'zero')),
         _p('ilc.robust_filter', True, 'with an identified FRF, filter f after every NOILC '
            'update with the robustness filter Q designed from it'),
+        _p('ilc.friction_model', True, 'estimate Coulomb friction from the first NOILC trial '
+           'and, when significant, learn through the nominal model with the friction '
+           'damping along each trial (time-varying)'),
         _p('ilc.robust_margin', 0.1, 'required robust convergence margin 1 - max(abs(Q) rho_wc) '
            '[-]', 0.01, 0.9),
         _p('ilc.robust_k_std', 3.0, 'width of the FRF uncertainty disk [standard '
