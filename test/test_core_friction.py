@@ -1,0 +1,95 @@
+"""
+NOILC through Coulomb friction: the estimate, the time-varying update, closed loop.
+
+The time-varying update is checked against the dense lifted oracle built column
+by column from the time-varying model, and against the LTI solver when the
+friction is zero; the estimate against the simulated truth of a friction plant
+(a test may read it); closed loop, the issue's target on the 1 % plant.
+"""
+
+from dataclasses import replace
+
+import numpy as np
+from numpy.testing import assert_allclose
+from wirebonder_ff.core.config import config_from_dict
+from wirebonder_ff.core.friction import (estimate_friction, friction_damping, FrictionEstimate,
+                                         FrictionNoilc)
+from wirebonder_ff.core.noilc import NoilcSolver
+from wirebonder_ff.core.nominal import NominalModel
+from wirebonder_ff.core.sensitivity import ProcessSensitivity
+from wirebonder_ff.offline_driver import OfflineDriver
+from wirebonder_ff.oracles import dense_noilc, end_weights
+from wirebonder_ff.plant_variants import config_for
+from wirebonder_ff.reproduce import noise_floor_rms
+
+CONFIG = config_from_dict({})
+TS = CONFIG.plant.sample_time
+
+
+def _solver(n_end=30):
+    nominal = replace(NominalModel.from_plant_parameters(CONFIG.nominal_model),
+                      servo_rate_hz=1.0 / TS)
+    sp = ProcessSensitivity.from_nominal(nominal, CONFIG.gains, 2)
+    return nominal, NoilcSolver(sp, 1e-4, end_samples=n_end, ramp_samples=10)
+
+
+def _velocity_profile(n):
+    """Return a y of moves (fast) and rests (slow), so that the damping switches."""
+    t = np.arange(n) * TS
+    return 5e-3 * (1.0 - np.cos(2.0 * np.pi * t / (n * TS))) * (np.sin(40.0 * t) > 0)
+
+
+def test_time_varying_update_equals_dense_lifted_oracle():
+    n = 240
+    nominal, solver = _solver()
+    est = FrictionEstimate(0.2, 1e-3, 5.0, 1000)
+    fn = FrictionNoilc(nominal, CONFIG.gains, 2, est, solver)
+    y = _velocity_profile(n)
+    levels = np.rint(friction_damping(y, est, TS) * 32).astype(int)
+    assert levels.min() == 0 and levels.max() == 32  # the model does vary
+    g = np.column_stack([fn.apply(levels, np.eye(n)[j]) for j in range(n)])
+    rng = np.random.default_rng(3)
+    e, f0 = 1e-6 * rng.standard_normal(n), 0.1 * rng.standard_normal(n)
+    w = end_weights(n, 30, solver.end_weight, 10)
+    ref = dense_noilc(g, e + g @ f0, solver.wf, 1.0, w)
+    out = fn.update(e, f0, y, TS)
+    assert_allclose(out.f, ref, rtol=0, atol=1e-7 * np.max(np.abs(ref)))
+    assert_allclose(out.predicted_error, e - g @ (out.f - f0), atol=1e-15)
+
+
+def test_zero_friction_equals_the_lti_solver():
+    n = 400
+    nominal, solver = _solver()
+    fn = FrictionNoilc(nominal, CONFIG.gains, 2, FrictionEstimate(0.0, 1e-3, 5.0, 1000),
+                       solver)
+    rng = np.random.default_rng(4)
+    e, f0 = 1e-6 * rng.standard_normal(n), 0.1 * rng.standard_normal(n)
+    ref = solver.update(e, f0).f
+    out = fn.update(e, f0, _velocity_profile(n), TS).f
+    assert_allclose(out, ref, rtol=0, atol=1e-8 * np.max(np.abs(ref)))
+
+
+def test_estimate_finds_the_friction_and_none_without():
+    for name, fraction in (('friction_5pct', 0.05), ('default', 0.0)):
+        config = config_for(name)
+        driver = OfflineDriver(config)
+        rec = driver.backend.run(driver.learner.initial_spec())
+        est = estimate_friction(rec.y, rec.u_applied, TS, driver.backend.delay_samples)
+        p = config.plant
+        if fraction:
+            assert est.significant
+            assert abs(est.coulomb_over_kf / (p.friction_coulomb / p.motor_constant) - 1) < 0.1
+            assert abs(est.smoothing_velocity / p.friction_smoothing_velocity - 1) < 0.25
+        else:
+            assert not est.significant
+
+
+def test_noilc_meets_the_floor_target_with_one_percent_friction():
+    config = config_for('friction_1pct')
+    results = {}
+    for model in (True, False):
+        driver = OfflineDriver(config)
+        driver.learner.friction_model = model
+        results[model] = min(driver.learner.run_ilc(driver.backend, 8))
+    floor = noise_floor_rms(config, len(driver.backend.reference))
+    assert results[True] <= 1.5 * floor < results[False]
