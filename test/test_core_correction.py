@@ -26,6 +26,8 @@ import numpy as np
 import pytest
 from wirebonder_ff.core.config import servo_from
 from wirebonder_ff.core.correction import bad_fraction, corrected_error, on_time_record
+from wirebonder_ff.core.feedforward import compute_feedforward
+from wirebonder_ff.core import learning
 from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.plant import HammersteinPlant
 from wirebonder_ff.core.reference import task_reference
@@ -129,3 +131,55 @@ def test_on_time_record_equals_the_on_time_trial(fraction):
         scale = np.max(np.abs(getattr(rec, row) - getattr(on_time, row)))
         assert scale > 0 and err <= 1e-9 * scale, (row, err, scale)
     assert np.array_equal(fixed.f, rec.f) and np.array_equal(fixed.r, rec.r)
+
+
+class LateTrials:
+    """The delay-d loop run trial after trial (one plant); trial ``late_trial`` has late commands."""
+
+    def __init__(self, cfg, late_trial, fraction):
+        c = cfg['controller']
+        self.sample_time = cfg.plant.sample_time
+        self.gains, self.delay_samples = cfg.gains, c['servo.delay_samples']
+        self.settle_samples = cfg.task.settle_samples(self.sample_time)
+        self.reference = task_reference(cfg.task, self.sample_time)
+        self.plant, self.servo = HammersteinPlant(cfg.plant), servo_from(c, self.sample_time)
+        self.line = CommandDelay(self.delay_samples)
+        self.late_trial, self.fraction, self.trials = late_trial, fraction, 0
+
+    def run(self, spec):
+        r = self.reference
+        f, _ = compute_feedforward(spec, r, self.sample_time, self.delay_samples)
+        rng = np.random.default_rng(self.trials)
+        late = rng.random(r.size + 1) < (self.fraction if self.trials == self.late_trial else 0)
+        self.trials += 1
+        self.servo.begin_trial(r, f, {'task_id': 'late-test'})
+        held, k = 0.0, 0
+        while self.servo.active:
+            u = self.servo.step(self.plant.measurement, self.line.applied)
+            if not late[k]:
+                held = u
+            self.plant.advance(self.line.push(held))
+            k += 1
+        return self.servo.take_record()
+
+
+def test_a_trial_with_late_commands_is_judged_by_its_corrected_error(monkeypatch):
+    # Trial 4 of 5 has 10 % late commands: its raw error is several times the best one,
+    # which the divergence guard (factor 2) would take for divergence; judged by the
+    # error corrected for them (within the correction's doubt) it is not. What it teaches
+    # carries the correction's residual (the model error times what the late commands
+    # did): near the floor the next on-time trial is worse by up to that (measured: 3.3 x
+    # the best of 1.5e-7 m), and the guard takes the best f back then.
+    cfg = small_config(dict(TWO_MOVES, error_limit=0.05), *NOMINAL)
+    backend = LateTrials(cfg, 3, 0.1)
+    learner = FeedforwardLearner.from_parameters(cfg['ilc_learner'], divergence_factor=2.0)
+    rms = learner.run_ilc(backend, 5)
+    assert rms[3] > 10.0 * min(rms[:3]), rms  # raw: what the late commands did
+    assert not any(e.startswith('trial 4') for e in learner.events), learner.events
+    assert rms[4] < 5.0 * min(rms[:3]), rms
+    # Without the doubt (guard on the corrected rms alone) trial 4 itself is rolled back.
+    backend = LateTrials(cfg, 3, 0.1)
+    strict = FeedforwardLearner.from_parameters(cfg['ilc_learner'], divergence_factor=2.0)
+    monkeypatch.setattr(learning, 'LATE_CORRECTION_DOUBT', 0.0)
+    strict.run_ilc(backend, 4)
+    assert any(e.startswith('trial 4') for e in strict.events), strict.events

@@ -55,6 +55,14 @@ _PARAMETERS = {'wf_relative': 'ilc.wf_relative', 'we': 'ilc.we',
                'robust_k_std': 'ilc.robust_k_std', 'friction_model': 'ilc.friction_model'}
 
 
+#: Relative uncertainty of the late-command correction (the model error of SP_hat) [-].
+LATE_CORRECTION_DOUBT = 0.1
+
+
+def _rms(x):
+    return float(np.sqrt(np.mean(x * x)))
+
+
 @dataclass
 class _NoilcRun:
     """The state of one :meth:`FeedforwardLearner.run_ilc` call."""
@@ -66,8 +74,9 @@ class _NoilcRun:
     keep: bool
     progress: object
     rms: list = field(default_factory=list)
-    best_rms: float = math.inf
+    best_rms: float = math.inf  # of the error corrected for late commands [m]
     best_f: object = None
+    last_judged: object = None  # rms of the last learned trial, corrected [m], or None
     rollbacks: int = 0
     skipped: int = 0
     robustness: object = None  # RobustnessFilter applied after every update, or None
@@ -387,15 +396,24 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         self.reference = rec.r.copy()
         self.task_id = rec.meta.get('task_id')
         self.feedforward = rec.f.copy()
-        if rec.rms_error < run.best_rms:
-            run.best_rms, run.best_f = rec.rms_error, rec.f.copy()
-        elif rec.rms_error > self.divergence_factor * run.best_rms:
+        # Late commands: learn from the error the trial would have had with them on time,
+        # and judge f by it too (on the wall clock the late commands vary trial to trial).
+        error = corrected_error(rec, run.sp)
+        late = bool(np.any(rec.u_applied != rec.u))
+        judged = _rms(error) if late else rec.rms_error
+        run.last_judged = judged
+        # The correction is as good as SP_hat: a growth within its uncertainty (a tenth of
+        # what the late commands did, test/test_core_correction.py) is not divergence.
+        doubt = LATE_CORRECTION_DOUBT * _rms(run.sp.apply(rec.u_applied - rec.u)) if late \
+            else 0.0
+        if judged < run.best_rms:
+            run.best_rms, run.best_f = judged, rec.f.copy()
+        elif judged - doubt > self.divergence_factor * run.best_rms:
             run.report(j, rec)
-            self._roll_back(run, j, f'rms {rec.rms_error:.3g} m > {self.divergence_factor:g} x '
+            what = 'rms corrected for late commands' if late else 'rms'
+            self._roll_back(run, j, f'{what} {judged:.3g} m > {self.divergence_factor:g} x '
                                     f'best {run.best_rms:.3g} m')
             return
-        # Late commands: learn from the error the trial would have had with them on time.
-        error = corrected_error(rec, run.sp)
         friction = self._friction_solver(run, rec)
         step = run.solver.update(error, rec.f) if friction is None else \
             friction.update(error, rec.f, rec.y, run.sp.sample_time)
@@ -467,12 +485,13 @@ class FeedforwardLearner(MachineSteps, FitSteps):
 
     def _keep_best(self, run):
         """With the guard on, keep the best trial's f as the result if the last was worse."""
-        if run.best_f is not None and run.rms and run.rms[-1] > 1.1 * run.best_rms and \
+        last = run.last_judged
+        if run.best_f is not None and last is not None and last > 1.1 * run.best_rms and \
                 math.isfinite(self.divergence_factor):
             self.feedforward = run.best_f  # what is fitted: the f of the best trial
             self.events.append(f'kept the f of the best trial (rms {run.best_rms:.3g} m) as '
                                'the NOILC result; the last trial had '
-                               f'{run.rms[-1]:.3g} m')
+                               f'{last:.3g} m')
 
     def _check_record(self, rec):
         if rec.meta.get('aborted'):
