@@ -24,10 +24,10 @@ plant peaks near 0.7 of i_max) the correction is off by up to the local gain los
 from fixtures import small_config, TWO_MOVES
 import numpy as np
 import pytest
+from wirebonder_ff.core import learning
 from wirebonder_ff.core.config import servo_from
 from wirebonder_ff.core.correction import bad_fraction, corrected_error, on_time_record
 from wirebonder_ff.core.feedforward import compute_feedforward
-from wirebonder_ff.core import learning
 from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.plant import HammersteinPlant
 from wirebonder_ff.core.reference import task_reference
@@ -134,7 +134,7 @@ def test_on_time_record_equals_the_on_time_trial(fraction):
 
 
 class LateTrials:
-    """The delay-d loop run trial after trial (one plant); trial ``late_trial`` has late commands."""
+    """The delay-d loop run trial after trial on one plant; ``late_trial`` has late commands."""
 
     def __init__(self, cfg, late_trial, fraction):
         c = cfg['controller']
