@@ -150,9 +150,12 @@ def _fit_summaries(fits, truth, peak):
 
 def _spec_of(fit):
     """Return the FeedforwardSpec of a fit (linear when phi is missing)."""
+    preview_samples = int(fit.get('preview_samples', 0))  # the drive delay it was fitted at
     if fit.get('phi') is None:
-        return FeedforwardSpec('linear', theta=tuple(fit['theta']))
-    return FeedforwardSpec('wiener', theta=tuple(fit['theta']), phi=fit['phi'])
+        return FeedforwardSpec('linear', theta=tuple(fit['theta']),
+                               preview_samples=preview_samples)
+    return FeedforwardSpec('wiener', theta=tuple(fit['theta']), phi=fit['phi'],
+                           preview_samples=preview_samples)
 
 
 def _checked_trial(driver, spec):
@@ -179,8 +182,7 @@ def _training_trials(config, driver, noilc, fits):
     """
     driver.set_task(config.task)
     records = {'noilc': noilc['records'][-1],
-               'linear': _checked_trial(driver, FeedforwardSpec(
-                   'linear', theta=tuple(fits['linear']['theta']))),
+               'linear': _checked_trial(driver, _spec_of(fits['linear'])),
                'wiener': _checked_trial(driver, _spec_of(fits['wiener']))}
     ts = config.plant.sample_time
     r = noilc['reference']
@@ -213,7 +215,7 @@ def _landscape(config, noilc, wiener, identification=None):
 
 def _extrapolation(config, driver, fits):
     """One trial per unseen reference with each fitted feedforward."""
-    specs = {'linear': FeedforwardSpec('linear', theta=tuple(fits['linear']['theta'])),
+    specs = {'linear': _spec_of(fits['linear']),
              'wiener': _spec_of(fits['wiener'])}
     refs = []
     for d, a in _references(config, 'extrapolation.'):

@@ -114,7 +114,8 @@ def feedforward_from(values, signal=()):
                            nonlinearity=values['feedforward.nonlinearity'],
                            knots=tuple(values['feedforward.knots']),
                            log_slopes=tuple(values['feedforward.log_slopes']),
-                           coulomb_velocity=values['feedforward.coulomb_velocity'])
+                           coulomb_velocity=values['feedforward.coulomb_velocity'],
+                           preview_samples=values.get('feedforward.preview_samples', 0))
 
 
 def gains_from(values):

@@ -22,11 +22,13 @@ from .nonlinearity import make_nonlinearity
 from .wiener import wiener_feedforward
 
 __all__ = ['FEEDFORWARD_MODES', 'FEEDFORWARD_NONLINEARITIES', 'FeedforwardSpec',
-           'check_feedforward_fields', 'preview', 'compute_feedforward']
+           'MAX_PREVIEW', 'check_feedforward_fields', 'preview', 'compute_feedforward']
 
 FEEDFORWARD_MODES = ('none', 'linear', 'wiener', 'ilc')
 #: Values of ``feedforward.nonlinearity`` (the h of mode ``wiener``).
 FEEDFORWARD_NONLINEARITIES = ('atanh', 'algebraic', 'monotone')
+#: Largest ``feedforward.preview_samples`` [samples].
+MAX_PREVIEW = 100
 
 
 def _floats(values):
@@ -35,7 +37,7 @@ def _floats(values):
 
 def check_feedforward_fields(mode='none', theta=(0.0, 0.0), phi=10.0, bases=DEFAULT_BASES,
                              nonlinearity='atanh', knots=(1.0,), log_slopes=(0.0,),
-                             coulomb_velocity=COULOMB_VELOCITY):
+                             coulomb_velocity=COULOMB_VELOCITY, preview_samples=0):
     """
     Validate every feedforward field on its own (not their lengths against each other).
 
@@ -72,6 +74,10 @@ def check_feedforward_fields(mode='none', theta=(0.0, 0.0), phi=10.0, bases=DEFA
     if not (math.isfinite(coulomb_velocity) and coulomb_velocity > 0.0):
         raise ValueError(f'feedforward.coulomb_velocity = {coulomb_velocity!r} must be '
                          'finite and > 0')
+    if isinstance(preview_samples, bool) or int(preview_samples) != preview_samples \
+            or not 0 <= preview_samples <= MAX_PREVIEW:
+        raise ValueError(f'feedforward.preview_samples = {preview_samples!r} must be an '
+                         f'integer in 0 .. {MAX_PREVIEW}')
 
 
 @dataclass(frozen=True)
@@ -99,6 +105,10 @@ class FeedforwardSpec:
         knots [A] and log-slopes [-], as many of each.
     coulomb_velocity : float
         Smoothing velocity of the ``coulomb`` basis [m/s].
+    preview_samples : int
+        Preview of ``linear`` and ``wiener`` beyond the loop delay [samples]:
+        the drive's own input delay (``model.delay_samples``, identified), so
+        that ``F(theta)`` acts on ``r[k + d + preview_samples]``.
 
     """
 
@@ -111,12 +121,14 @@ class FeedforwardSpec:
     knots: tuple = (1.0,)
     log_slopes: tuple = (0.0,)
     coulomb_velocity: float = COULOMB_VELOCITY
+    preview_samples: int = 0
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
         check_feedforward_fields(self.mode, self.theta, self.phi, self.bases,
                                  self.nonlinearity, self.knots, self.log_slopes,
-                                 self.coulomb_velocity)
+                                 self.coulomb_velocity, self.preview_samples)
+        object.__setattr__(self, 'preview_samples', int(self.preview_samples))
         for name in ('theta', 'knots', 'log_slopes'):
             object.__setattr__(self, name, _floats(getattr(self, name)))
         object.__setattr__(self, 'bases', validate_bases(self.bases))
@@ -184,8 +196,8 @@ def compute_feedforward(spec, r, sample_time, delay_samples=0):
         Ts [s].
     delay_samples : int
         The loop delay d: ``linear`` and ``wiener`` act on :func:`preview`
-        ``(r, d)``; a learned ``ilc`` signal is taken as it is (NOILC learns
-        it through a model that includes the delay).
+        ``(r, d + spec.preview_samples)``; a learned ``ilc`` signal is taken
+        as it is (NOILC learns it through a model that includes the delay).
 
     Returns
     -------
@@ -205,8 +217,8 @@ def compute_feedforward(spec, r, sample_time, delay_samples=0):
         if not np.all(np.isfinite(f)):
             raise ValueError('feedforward.signal must be finite')
         return f.copy(), 0
-    basis = feedforward_basis(preview(r, delay_samples), sample_time, spec.bases,
-                              spec.coulomb_velocity)
+    basis = feedforward_basis(preview(r, delay_samples + spec.preview_samples), sample_time,
+                              spec.bases, spec.coulomb_velocity)
     if spec.mode == 'linear':
         return feedforward_operator(spec.theta, basis), 0
     if spec.nonlinearity == 'atanh':  # the paper's: as it always was

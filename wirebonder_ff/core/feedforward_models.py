@@ -213,6 +213,9 @@ class ModelFit:
         Cross-validation, filled by :func:`~wirebonder_ff.core.model_choice.choose_model`.
     grid : dict
         The phi search (``phi``, ``cost``) of atanh and algebraic fits.
+    preview_samples : int
+        Preview of the reference beyond the loop delay it was fitted with (the
+        identified drive delay; ``feedforward.preview_samples``) [samples].
 
     """
 
@@ -226,6 +229,7 @@ class ModelFit:
     seconds: float = 0.0
     cv: dict = field(default_factory=dict)
     grid: dict = field(default_factory=dict)
+    preview_samples: int = 0
 
     @property
     def n_parameters(self):
@@ -248,7 +252,8 @@ class ModelFit:
         out.update({'parameters': self.parameters(), 'n_parameters': self.n_parameters,
                     'cost': float(self.cost), 'relative_cost': float(self.relative_cost),
                     'std': self.std, 'clipped': int(self.clipped),
-                    'seconds': float(self.seconds)})
+                    'seconds': float(self.seconds),
+                    'preview_samples': int(self.preview_samples)})
         if self.cv:
             out['cv'] = self.cv
         return out
@@ -268,7 +273,8 @@ class ModelFit:
                    nonlinearity=make_nonlinearity(spec.nonlinearity, params),
                    cost=float(data['cost']), relative_cost=float(data['relative_cost']),
                    std=dict(data.get('std', {})), clipped=int(data.get('clipped', 0)),
-                   seconds=float(data.get('seconds', 0.0)), cv=dict(data.get('cv', {})))
+                   seconds=float(data.get('seconds', 0.0)), cv=dict(data.get('cv', {})),
+                   preview_samples=int(data.get('preview_samples', 0)))
 
 
 class _ModelProblem:

@@ -53,9 +53,14 @@ class FitSteps:
             delay_samples = self.delay_samples
         sp = self.process_sensitivity(backend_sample_time, gains, delay_samples)
         self._learning_under(backend_sample_time, gains)
-        r = preview(self.reference, delay_samples)  # the servo's F(theta) acts on it
+        # SP_hat holds the loop delay and the drive's (model.delay_samples): f_NOILC leads r
+        # by both, so F(theta) acts on r previewed by both (the controller previews by the
+        # loop delay and by feedforward.preview_samples = the drive's).
+        drive = self.drive_preview
+        r = preview(self.reference, delay_samples + drive)
         self.linear = fit_linear(sp, self.feedforward, r)
         self.wiener = fit_wiener(sp, self.feedforward, r, grid_points=self.grid_points)
+        self.linear.preview_samples = self.wiener.preview_samples = drive
         self.models, self.models_skipped = None, ''
         try:
             self.models = choose_model(sp, self.feedforward, r, self.candidates)
@@ -64,7 +69,15 @@ class FitSteps:
                 raise
             self.models_skipped = f"no model choice: {err}; the paper's fit is applied"
             self.events.append(self.models_skipped)
+        else:
+            for fit in self.models.fits.values():
+                fit.preview_samples = drive
         return self.wiener
+
+    @property
+    def drive_preview(self):
+        """Return the preview beyond the loop delay: the nominal drive delay [samples]."""
+        return int(self.nominal_model.delay_samples)
 
     def chosen_feedforward(self):
         """
@@ -75,14 +88,11 @@ class FitSteps:
         ``wiener``), so the default applies exactly what it always did.
         """
         if self.models is None and self.wiener is not None:  # no choice was possible
-            return FeedforwardSpec('wiener', theta=tuple(self.wiener.theta),
-                                   phi=self.wiener.phi) if math.isfinite(self.wiener.phi) \
-                else FeedforwardSpec('linear', theta=tuple(self.wiener.theta))
+            return _fit_spec(self.wiener)
         best = self.model_fit()
         if best.spec.bases == DEFAULT_BASES and best.spec.nonlinearity == 'atanh' \
                 and self.wiener is not None and math.isfinite(self.wiener.phi):
-            return FeedforwardSpec('wiener', theta=tuple(self.wiener.theta),
-                                   phi=self.wiener.phi)
+            return _fit_spec(self.wiener)
         return model_spec(best)
 
     def model_fit(self, name=None):
@@ -144,7 +154,8 @@ class FitSteps:
 
         def runner(theta):
             spec = FeedforwardSpec(ff_mode, theta=tuple(theta),
-                                   phi=phi if math.isfinite(phi) else 1.0)
+                                   phi=phi if math.isfinite(phi) else 1.0,
+                                   preview_samples=fit.preview_samples)
             rec = backend.run(spec)
             self._check_record(rec)
             reference.setdefault('r', rec.r.copy())
@@ -157,7 +168,8 @@ class FitSteps:
 
         # The reference comes with the first record: learn from it.
         first = runner(fit.theta)
-        result = run_ilc_bf(_Replay(first, runner), sp, preview(first.r, _loop_delay(backend)),
+        result = run_ilc_bf(_Replay(first, runner), sp,
+                            preview(first.r, _loop_delay(backend) + fit.preview_samples),
                             fit.theta, trials, phi=phi,
                             w_relative=self.ilc_bf_w_relative, progress=progress)
         self.ilc_bf[mode] = result
@@ -165,7 +177,10 @@ class FitSteps:
 
     def _run_model_ilc_bf(self, backend, trials, fit, progress):
         """ILC-BF of theta of a fitted model, its nonlinearity fixed."""
-        sp = self.process_sensitivity(backend.sample_time, backend.gains)
+        # As in the paper's ILC-BF: SP_hat with the loop delay, F(theta) on the reference
+        # the controller previews (loop delay and the fit's drive preview).
+        delay = _loop_delay(backend)
+        sp = self.process_sensitivity(backend.sample_time, backend.gains, delay)
 
         def runner(theta):
             rec = backend.run(model_spec(fit, theta))
@@ -174,13 +189,23 @@ class FitSteps:
 
         first = runner(fit.theta)
         phi = fit.nonlinearity.parameters().get('phi')
-        result = run_ilc_bf(_Replay(first, runner), sp, first.r, fit.theta, trials,
+        result = run_ilc_bf(_Replay(first, runner), sp,
+                            preview(first.r, delay + fit.preview_samples), fit.theta, trials,
                             phi=math.inf if phi is None else phi,
                             w_relative=self.ilc_bf_w_relative, progress=progress,
                             bases=fit.spec.bases, nonlinearity=fit.nonlinearity,
                             coulomb_velocity=fit.spec.coulomb_velocity)
         self.ilc_bf[f'model:{fit.spec.name}'] = result
         return result
+
+
+def _fit_spec(fit):
+    """Return the FeedforwardSpec of the paper's or the linear fit (linear: phi inf)."""
+    if math.isfinite(fit.phi):
+        return FeedforwardSpec('wiener', theta=tuple(fit.theta), phi=fit.phi,
+                               preview_samples=fit.preview_samples)
+    return FeedforwardSpec('linear', theta=tuple(fit.theta),
+                           preview_samples=fit.preview_samples)
 
 
 def _loop_delay(backend):

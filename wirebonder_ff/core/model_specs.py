@@ -36,7 +36,8 @@ def model_spec(fit, theta=None):
     """
     theta = tuple(float(v) for v in (fit.theta if theta is None else theta))
     common = {'theta': theta, 'bases': fit.spec.bases,
-              'coulomb_velocity': fit.spec.coulomb_velocity}
+              'coulomb_velocity': fit.spec.coulomb_velocity,
+              'preview_samples': int(fit.preview_samples)}
     params = fit.nonlinearity.parameters()
     name = fit.nonlinearity.name
     if name == 'identity' or (name in ('atanh', 'algebraic') and params['phi'] is None):
@@ -67,7 +68,8 @@ def controller_parameters(spec):
             'feedforward.nonlinearity': spec.nonlinearity,
             'feedforward.phi': float(spec.phi), 'feedforward.knots': list(spec.knots),
             'feedforward.log_slopes': list(spec.log_slopes),
-            'feedforward.coulomb_velocity': float(spec.coulomb_velocity)}
+            'feedforward.coulomb_velocity': float(spec.coulomb_velocity),
+            'feedforward.preview_samples': int(spec.preview_samples)}
 
 
 def restore_models(data):

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import math
 
 from .bases import BASES, COULOMB_VELOCITY
-from .feedforward import FEEDFORWARD_MODES, FEEDFORWARD_NONLINEARITIES
+from .feedforward import FEEDFORWARD_MODES, FEEDFORWARD_NONLINEARITIES, MAX_PREVIEW
 from .feedforward_models import DEFAULT_CANDIDATES, parse_candidate
 from .saturation import SATURATION_SHAPES
 
@@ -166,6 +166,9 @@ PARAMETERS = {
            'per knot [-]', -50.0, 50.0, max_length=16),
         _p('feedforward.coulomb_velocity', COULOMB_VELOCITY, 'smoothing velocity of the '
            'coulomb basis tanh(v / v_s): v_s [m/s]', 1e-9, 10.0),
+        _p('feedforward.preview_samples', 0, 'preview of modes linear and wiener beyond '
+           'servo.delay_samples: the identified drive delay model.delay_samples [samples]', 0,
+           MAX_PREVIEW),
         _p('monitoring.publish', True, 'publish reference, tracking_error, feedforward'),
         _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
         _p('stall_timeout', 5.0, 'abort a trial when no encoder sample came for this long [s]',

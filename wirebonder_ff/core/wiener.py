@@ -154,6 +154,9 @@ class WienerFit:
         Wall time of the fit [s].
     grid : dict
         The global search: ``phi`` values and their best costs.
+    preview_samples : int
+        Preview of the reference beyond the loop delay it was fitted with (the
+        identified drive delay; ``feedforward.preview_samples``) [samples].
 
     """
 
@@ -165,6 +168,7 @@ class WienerFit:
     clipped: int = 0
     seconds: float = 0.0
     grid: dict = field(default_factory=dict)
+    preview_samples: int = 0
 
     def as_dict(self):
         """Plain-Python summary for JSON/YAML."""
@@ -172,7 +176,8 @@ class WienerFit:
                 'phi': float(self.phi) if math.isfinite(self.phi) else None,
                 'cost': float(self.cost), 'relative_cost': float(self.relative_cost),
                 'std': {k: float(v) for k, v in self.std.items()},
-                'clipped': int(self.clipped), 'seconds': float(self.seconds)}
+                'clipped': int(self.clipped), 'seconds': float(self.seconds),
+                'preview_samples': int(self.preview_samples)}
 
     @classmethod
     def from_dict(cls, data):
@@ -181,7 +186,8 @@ class WienerFit:
         return cls(theta=np.asarray(data['theta'], dtype=float),
                    phi=math.inf if phi is None else float(phi), cost=float(data['cost']),
                    relative_cost=float(data['relative_cost']), std=dict(data.get('std', {})),
-                   clipped=int(data.get('clipped', 0)), seconds=float(data.get('seconds', 0)))
+                   clipped=int(data.get('clipped', 0)), seconds=float(data.get('seconds', 0)),
+                   preview_samples=int(data.get('preview_samples', 0)))
 
 
 def _validate_fit_data(sp, f_target, r):
