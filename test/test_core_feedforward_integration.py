@@ -71,7 +71,7 @@ def test_controller_f_of_a_model_is_model_feedforward(nonlinearity, extra):
     ('feedforward.bases', ['acceleration', 'acceleration'], 'repeats'),
     ('feedforward.bases', 'velocity', 'list of strings'),
     ('feedforward.nonlinearity', 'identity', 'atanh, algebraic, monotone'),
-    ('feedforward.theta', [0.0] * 6, 'length'),
+    ('feedforward.theta', [0.0] * 8, 'length'),  # more than BASES
     ('feedforward.knots', [0.0, 1.0], '[1e-09, 1e+09]'),
     ('ilc_learner:fit.candidates', ['paper', 'paper2=velocity:spline'], 'spline'),
 ])

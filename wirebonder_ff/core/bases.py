@@ -28,8 +28,8 @@ import math
 
 import numpy as np
 
-__all__ = ['BASES', 'DEFAULT_BASES', 'COULOMB_VELOCITY', 'feedforward_basis', 'validate_bases',
-           'feedforward_operator']
+__all__ = ['BASES', 'DEFAULT_BASES', 'COULOMB_VELOCITY', 'RIPPLE_BASES', 'RIPPLE_PERIOD',
+           'feedforward_basis', 'validate_bases', 'feedforward_operator']
 
 
 _ACCEL_TAPS = np.array([-1.0, 7.0, -6.0, -6.0, 7.0, -1.0]) / 8.0  # r_k+3 ... r_k-2
@@ -47,7 +47,13 @@ _STENCILS = {'acceleration': (_ACCEL_TAPS, 3, 2), 'jerk': (_JERK_TAPS, 3, 3),
 
 
 #: Basis names of :func:`feedforward_basis`.
-BASES = ('velocity', 'acceleration', 'coulomb', 'jerk', 'snap')
+BASES = ('velocity', 'acceleration', 'coulomb', 'jerk', 'snap', 'ripple_sin', 'ripple_cos')
+
+#: The force-ripple bases: acceleration times sin / cos of 2 pi r / ripple_period.
+RIPPLE_BASES = ('ripple_sin', 'ripple_cos')
+
+#: Default period of the ripple bases [m].
+RIPPLE_PERIOD = 0.02
 
 
 #: The paper's basis (eq. 12).
@@ -59,7 +65,7 @@ COULOMB_VELOCITY = 5e-3
 
 
 def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
-                      coulomb_velocity=COULOMB_VELOCITY):
+                      coulomb_velocity=COULOMB_VELOCITY, ripple_period=RIPPLE_PERIOD):
     """
     Basis signals ``Psi(r)`` of the feedforward operator, one row per basis.
 
@@ -75,7 +81,12 @@ def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
     - ``jerk``: ``(-1, 11, -28, 28, -11, 1) / (6 Ts^3)`` on ``r_k+3 .. r_k-2``;
     - ``snap``: ``(-1, 8, -18, 11, 11, -18, 8, -1) / (6 Ts^4)`` on ``r_k+4 .. r_k-3``;
     - ``coulomb``: ``tanh(v_k / coulomb_velocity)``, the smoothed sign of the
-      velocity row (dimensionless, so its theta is a current [A]).
+      velocity row (dimensionless, so its theta is a current [A]);
+    - ``ripple_sin``, ``ripple_cos``: the acceleration row times ``sin`` /
+      ``cos(2 pi rbar_k / ripple_period)``, ``rbar_k = (r_k + r_k+1) / 2`` the
+      position at the middle of the hold interval: a motor constant
+      ``Kf (1 + a sin(2 pi p / P + phase))`` needs ``theta2 a (1 - a sin(...))``
+      to first order in the ripple a.
 
     Parameters
     ----------
@@ -88,12 +99,14 @@ def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
         (and of theta). The default is the paper's ``[velocity, acceleration]``.
     coulomb_velocity : float
         Smoothing velocity v_s [m/s] of the ``coulomb`` row, > 0.
+    ripple_period : float
+        Period of the ripple rows [m], > 0.
 
     Returns
     -------
     numpy.ndarray
         Shape ``(len(bases), N)``: velocity [m/s], acceleration [m/s^2], jerk
-        [m/s^3], snap [m/s^4], coulomb [-].
+        [m/s^3], snap [m/s^4], coulomb [-], ripple rows [m/s^2].
 
     """
     r = np.asarray(r, dtype=float)
@@ -102,6 +115,9 @@ def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
     bases = validate_bases(bases)
     if 'coulomb' in bases and not (math.isfinite(coulomb_velocity) and coulomb_velocity > 0.0):
         raise ValueError(f'coulomb_velocity = {coulomb_velocity!r} must be finite and > 0')
+    ripple = any(b in RIPPLE_BASES for b in bases)
+    if ripple and not (math.isfinite(ripple_period) and ripple_period > 0.0):
+        raise ValueError(f'ripple_period = {ripple_period!r} must be finite and > 0')
     n = r.size
     ext = np.concatenate([np.full(3, r[0]), r, np.full(4, r[-1])])  # ext[i+3] = r_i
     basis = np.empty((len(bases), n))
@@ -109,13 +125,22 @@ def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
         if name in ('velocity', 'coulomb'):
             vel = (ext[4:n + 4] - ext[3:n + 3]) / sample_time
             basis[row] = vel if name == 'velocity' else np.tanh(vel / coulomb_velocity)
-            continue
-        taps, lead, order = _STENCILS[name]
-        acc = np.zeros(n)
-        for j, tap in enumerate(taps):  # tap j multiplies r_(k + lead - j)
-            acc += tap * ext[3 + lead - j:3 + lead - j + n]
-        basis[row] = acc / sample_time ** order
+        elif name in RIPPLE_BASES:
+            angle = np.pi * (ext[3:n + 3] + ext[4:n + 4]) / ripple_period  # 2 pi rbar / P
+            wave = np.sin(angle) if name == 'ripple_sin' else np.cos(angle)
+            basis[row] = wave * _stencil(ext, n, 'acceleration', sample_time)
+        else:
+            basis[row] = _stencil(ext, n, name, sample_time)
     return basis
+
+
+def _stencil(ext, n, name, sample_time):
+    """Apply the finite-difference stencil of ``name`` to the extended reference."""
+    taps, lead, order = _STENCILS[name]
+    acc = np.zeros(n)
+    for j, tap in enumerate(taps):  # tap j multiplies r_(k + lead - j)
+        acc += tap * ext[3 + lead - j:3 + lead - j + n]
+    return acc / sample_time ** order
 
 
 def validate_bases(bases):

@@ -17,6 +17,7 @@ import math
 
 import yaml
 
+from .bases import RIPPLE_PERIOD
 from .feedback import DiscreteFeedback, PidGains
 from .feedforward import FeedforwardSpec
 from .nominal import NominalModel
@@ -115,7 +116,8 @@ def feedforward_from(values, signal=()):
                            knots=tuple(values['feedforward.knots']),
                            log_slopes=tuple(values['feedforward.log_slopes']),
                            coulomb_velocity=values['feedforward.coulomb_velocity'],
-                           preview_samples=values.get('feedforward.preview_samples', 0))
+                           preview_samples=values.get('feedforward.preview_samples', 0),
+                           ripple_period=values.get('feedforward.ripple_period', RIPPLE_PERIOD))
 
 
 def gains_from(values):

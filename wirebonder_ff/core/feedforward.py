@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
-                    validate_bases)
+                    RIPPLE_PERIOD, validate_bases)
 from .nonlinearity import make_nonlinearity
 from .wiener import wiener_feedforward
 
@@ -37,7 +37,8 @@ def _floats(values):
 
 def check_feedforward_fields(mode='none', theta=(0.0, 0.0), phi=10.0, bases=DEFAULT_BASES,
                              nonlinearity='atanh', knots=(1.0,), log_slopes=(0.0,),
-                             coulomb_velocity=COULOMB_VELOCITY, preview_samples=0):
+                             coulomb_velocity=COULOMB_VELOCITY, preview_samples=0,
+                             ripple_period=RIPPLE_PERIOD):
     """
     Validate every feedforward field on its own (not their lengths against each other).
 
@@ -74,6 +75,9 @@ def check_feedforward_fields(mode='none', theta=(0.0, 0.0), phi=10.0, bases=DEFA
     if not (math.isfinite(coulomb_velocity) and coulomb_velocity > 0.0):
         raise ValueError(f'feedforward.coulomb_velocity = {coulomb_velocity!r} must be '
                          'finite and > 0')
+    if not (math.isfinite(ripple_period) and ripple_period > 0.0):
+        raise ValueError(f'feedforward.ripple_period = {ripple_period!r} must be finite and '
+                         '> 0 [m]')
     if isinstance(preview_samples, bool) or int(preview_samples) != preview_samples \
             or not 0 <= preview_samples <= MAX_PREVIEW:
         raise ValueError(f'feedforward.preview_samples = {preview_samples!r} must be an '
@@ -109,6 +113,8 @@ class FeedforwardSpec:
         Preview of ``linear`` and ``wiener`` beyond the loop delay [samples]:
         the drive's own input delay (``model.delay_samples``, identified), so
         that ``F(theta)`` acts on ``r[k + d + preview_samples]``.
+    ripple_period : float
+        Period of the ``ripple_sin`` / ``ripple_cos`` bases [m].
 
     """
 
@@ -122,12 +128,14 @@ class FeedforwardSpec:
     log_slopes: tuple = (0.0,)
     coulomb_velocity: float = COULOMB_VELOCITY
     preview_samples: int = 0
+    ripple_period: float = RIPPLE_PERIOD
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
         check_feedforward_fields(self.mode, self.theta, self.phi, self.bases,
                                  self.nonlinearity, self.knots, self.log_slopes,
-                                 self.coulomb_velocity, self.preview_samples)
+                                 self.coulomb_velocity, self.preview_samples,
+                                 self.ripple_period)
         object.__setattr__(self, 'preview_samples', int(self.preview_samples))
         for name in ('theta', 'knots', 'log_slopes'):
             object.__setattr__(self, name, _floats(getattr(self, name)))
@@ -218,7 +226,7 @@ def compute_feedforward(spec, r, sample_time, delay_samples=0):
             raise ValueError('feedforward.signal must be finite')
         return f.copy(), 0
     basis = feedforward_basis(preview(r, delay_samples + spec.preview_samples), sample_time,
-                              spec.bases, spec.coulomb_velocity)
+                              spec.bases, spec.coulomb_velocity, spec.ripple_period)
     if spec.mode == 'linear':
         return feedforward_operator(spec.theta, basis), 0
     if spec.nonlinearity == 'atanh':  # the paper's: as it always was

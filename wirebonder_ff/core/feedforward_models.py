@@ -19,7 +19,7 @@ is by K-fold cross-validation over the moves of the training task, with a tie
 rule for the number of parameters; see its docstring for why.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import math
 import time
 
@@ -27,8 +27,9 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
-                    validate_bases)
+                    RIPPLE_BASES, RIPPLE_PERIOD, validate_bases)
 from .nonlinearity import make_nonlinearity, Monotone, NONLINEARITIES
+from .ripple import search_period
 from .wiener import _validate_fit_data, DOMAIN_MARGIN, gauss_newton
 
 __all__ = ['ModelSpec', 'CANDIDATES', 'DEFAULT_CANDIDATES', 'parse_candidate', 'ModelFit',
@@ -52,6 +53,9 @@ class ModelSpec:
         Smoothing velocity of the ``coulomb`` basis [m/s].
     knots : int
         Number of knots of a ``monotone`` nonlinearity.
+    ripple_period : float
+        Period of the ``ripple_sin`` / ``ripple_cos`` bases [m]; 0: estimated
+        from the data by the fit (one more parameter).
 
     """
 
@@ -60,6 +64,7 @@ class ModelSpec:
     nonlinearity: str = 'atanh'
     coulomb_velocity: float = COULOMB_VELOCITY
     knots: int = 4
+    ripple_period: float = 0.0
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
@@ -73,12 +78,20 @@ class ModelSpec:
             raise ValueError(f'model {self.name}: coulomb_velocity must be finite and > 0')
         if not (isinstance(self.knots, int) and 1 <= self.knots <= 16):
             raise ValueError(f'model {self.name}: knots = {self.knots!r} must be in 1 .. 16')
+        if not (math.isfinite(self.ripple_period) and self.ripple_period >= 0.0):
+            raise ValueError(f'model {self.name}: ripple_period must be finite and >= 0')
+
+    @property
+    def ripple(self):
+        """Whether the model has a ripple basis."""
+        return any(b in RIPPLE_BASES for b in self.bases)
 
     @property
     def n_parameters(self):
         """Count the fitted parameters (theta plus those of h)."""
         extra = {'identity': 0, 'atanh': 1, 'algebraic': 1, 'monotone': self.knots}
-        return len(self.bases) + extra[self.nonlinearity]
+        estimated = int(self.ripple and self.ripple_period == 0.0)
+        return len(self.bases) + extra[self.nonlinearity] + estimated
 
     def as_dict(self):
         """Plain-Python form."""
@@ -87,6 +100,8 @@ class ModelSpec:
             out['coulomb_velocity'] = float(self.coulomb_velocity)
         if self.nonlinearity == 'monotone':
             out['knots'] = int(self.knots)
+        if self.ripple:
+            out['ripple_period'] = float(self.ripple_period)
         return out
 
 
@@ -103,16 +118,22 @@ CANDIDATES = {
     'monotone': ModelSpec('monotone', _VA, 'monotone'),
     'coulomb_monotone': ModelSpec('coulomb_monotone', _VAC, 'monotone'),
     'jerk': ModelSpec('jerk', _VA + ('jerk',), 'atanh'),
+    'flex': ModelSpec('flex', _VA + ('jerk', 'snap'), 'atanh'),
+    'ripple': ModelSpec('ripple', _VA + RIPPLE_BASES, 'atanh'),
+    'full': ModelSpec('full', _VAC + ('jerk', 'snap') + RIPPLE_BASES, 'algebraic'),
 }
 
 #: The default ``fit.candidates``: the paper's model, the linear one it replaces, one model
-#: per deviation of the plant from it (Coulomb friction; a saturation that is not a tanh),
-#: both at once, and the learned monotone inverse for a saturation of no known shape. Jerk
-#: and snap (current-loop lag, delay, flexible mode) are not in the default: on the rigid
-#: stage they only fit noise.
+#: per deviation of the plant from it (Coulomb friction; a saturation that is not a tanh;
+#: a current-loop lag: jerk; a flexible mode: jerk and snap, the rigid-plus-mode inverse
+#: ``m (a + 2 zeta / w j + snap / w^2)``; a force ripple: acceleration x sin / cos of the
+#: position over a period estimated from the data), all at once, and the learned monotone
+#: inverse for
+#: a saturation of no known shape. On the rigid stage jerk and snap only fit noise: the
+#: significance test of :func:`~wirebonder_ff.core.model_choice.choose_model` keeps them out.
 DEFAULT_CANDIDATES = tuple(CANDIDATES[k] for k in
                            ('paper', 'linear', 'coulomb', 'algebraic', 'coulomb_algebraic',
-                            'coulomb_monotone'))
+                            'coulomb_monotone', 'jerk', 'flex', 'ripple', 'full'))
 
 
 def parse_candidate(text):
@@ -143,7 +164,8 @@ def parse_candidate(text):
 
 
 def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
-                      coulomb_velocity=COULOMB_VELOCITY, margin=DOMAIN_MARGIN):
+                      coulomb_velocity=COULOMB_VELOCITY, margin=DOMAIN_MARGIN,
+                      ripple_period=RIPPLE_PERIOD):
     """
     Compute the feedforward of a model for one reference, as the controller does.
 
@@ -166,6 +188,8 @@ def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
         Smoothing velocity of the ``coulomb`` basis [m/s].
     margin : float
         Domain guard margin.
+    ripple_period : float
+        Period of the ripple bases [m].
 
     Returns
     -------
@@ -177,7 +201,7 @@ def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
     """
     h = nonlinearity if not isinstance(nonlinearity, str) else \
         make_nonlinearity(nonlinearity, params)
-    basis = feedforward_basis(r, sample_time, bases, coulomb_velocity)
+    basis = feedforward_basis(r, sample_time, bases, coulomb_velocity, ripple_period)
     theta = np.asarray(theta, dtype=float)
     if theta.shape != (len(basis),) or not np.all(np.isfinite(theta)):
         raise ValueError(f'feedforward.theta = {theta.tolist()} must be {len(basis)} finite '
@@ -216,6 +240,9 @@ class ModelFit:
     preview_samples : int
         Preview of the reference beyond the loop delay it was fitted with (the
         identified drive delay; ``feedforward.preview_samples``) [samples].
+    ripple_period : float
+        Period of the ripple bases [m]: the spec's, or the one estimated from
+        the data when the spec's is 0.
 
     """
 
@@ -230,6 +257,7 @@ class ModelFit:
     cv: dict = field(default_factory=dict)
     grid: dict = field(default_factory=dict)
     preview_samples: int = 0
+    ripple_period: float = RIPPLE_PERIOD
 
     @property
     def n_parameters(self):
@@ -244,7 +272,7 @@ class ModelFit:
         """``(f, clipped)`` of this model for a reference; see :func:`model_feedforward`."""
         return model_feedforward(r, sample_time, self.spec.bases, self.theta,
                                  self.nonlinearity, coulomb_velocity=self.spec.coulomb_velocity,
-                                 margin=margin)
+                                 margin=margin, ripple_period=self.ripple_period)
 
     def as_dict(self):
         """results.json ``models`` entry."""
@@ -254,6 +282,8 @@ class ModelFit:
                     'std': self.std, 'clipped': int(self.clipped),
                     'seconds': float(self.seconds),
                     'preview_samples': int(self.preview_samples)})
+        if self.spec.ripple:
+            out['fitted_ripple_period'] = float(self.ripple_period)
         if self.cv:
             out['cv'] = self.cv
         return out
@@ -263,7 +293,7 @@ class ModelFit:
         """Rebuild from :meth:`as_dict` output."""
         spec = ModelSpec(name, tuple(data['bases']), data['nonlinearity'],
                          float(data.get('coulomb_velocity', COULOMB_VELOCITY)),
-                         int(data.get('knots', 4)))
+                         int(data.get('knots', 4)), float(data.get('ripple_period', 0.0)))
         params = dict(data['parameters'])
         theta = np.asarray(params.pop('theta'), dtype=float)
         if theta.shape != (len(spec.bases),):
@@ -274,7 +304,8 @@ class ModelFit:
                    cost=float(data['cost']), relative_cost=float(data['relative_cost']),
                    std=dict(data.get('std', {})), clipped=int(data.get('clipped', 0)),
                    seconds=float(data.get('seconds', 0.0)), cv=dict(data.get('cv', {})),
-                   preview_samples=int(data.get('preview_samples', 0)))
+                   preview_samples=int(data.get('preview_samples', 0)),
+                   ripple_period=float(data.get('fitted_ripple_period', RIPPLE_PERIOD)))
 
 
 class _ModelProblem:
@@ -380,7 +411,39 @@ def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.
         if weights.shape != r.shape or not np.all(np.isfinite(weights)) \
                 or np.any(weights < 0.0) or not np.any(weights):
             raise ValueError('weights must be finite, >= 0, not all zero, one per sample')
-    basis = feedforward_basis(r, sp.sample_time, spec.bases, spec.coulomb_velocity)
+    period, period_grid = spec.ripple_period, {}
+    if spec.ripple and period == 0.0:
+        period, period_grid = _estimate_period(sp, f_target, r, spec, weights, grid_points,
+                                               phi_range, margin)
+    fit = _fit_at(sp, f_target, r, spec, weights, grid_points, phi_range, margin,
+                  period or RIPPLE_PERIOD)
+    fit.grid.update(period_grid)
+    fit.seconds = time.perf_counter() - t0
+    return fit
+
+
+def _estimate_period(sp, f_target, r, spec, weights, grid_points, phi_range, margin):
+    """Ripple period: the model without ripple bases, then its cost per period."""
+    rigid = replace(spec, bases=tuple(b for b in spec.bases if b not in RIPPLE_BASES))
+    start = _fit_at(sp, f_target, r, rigid, weights, grid_points, phi_range, margin)
+    theta0 = np.zeros(len(spec.bases))
+    theta0[[spec.bases.index(b) for b in rigid.bases]] = start.theta
+
+    def cost_at(period):
+        basis = feedforward_basis(r, sp.sample_time, spec.bases, spec.coulomb_velocity,
+                                  period)
+        return _ModelProblem(sp, f_target, basis, margin, weights).theta_for_h(
+            theta0, start.nonlinearity, iterations=8)[1]
+
+    period, grid = search_period(cost_at, float(np.ptp(r)))
+    return period, {'ripple_period': grid['period'], 'ripple_cost': grid['cost']}
+
+
+def _fit_at(sp, f_target, r, spec, weights, grid_points, phi_range, margin,
+            ripple_period=RIPPLE_PERIOD):
+    """Fit one model class with its ripple period given."""
+    basis = feedforward_basis(r, sp.sample_time, spec.bases, spec.coulomb_velocity,
+                              ripple_period)
     prob = _ModelProblem(sp, f_target, basis, margin, weights)
     nb = len(basis)
     # Linear start: exact least squares.
@@ -409,11 +472,9 @@ def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.
     except np.linalg.LinAlgError:
         pass
     energy = float(prob.target @ prob.target)
-    fit = ModelFit(spec=spec, theta=np.asarray(theta, dtype=float), nonlinearity=h,
-                   cost=cost_scaled / prob.scale ** 2, relative_cost=cost_scaled / energy,
-                   std=std, clipped=clipped, seconds=time.perf_counter() - t0)
-    fit.grid = grid
-    return fit
+    return ModelFit(spec=spec, theta=np.asarray(theta, dtype=float), nonlinearity=h,
+                    cost=cost_scaled / prob.scale ** 2, relative_cost=cost_scaled / energy,
+                    std=std, clipped=clipped, grid=grid, ripple_period=ripple_period)
 
 
 def _fit_mu_family(prob, name, f_target, theta_lin, best, grid_points, phi_range):

@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from .bases import COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis
+from .bases import COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, RIPPLE_PERIOD
 
 __all__ = ['BasisIlc', 'IlcBfResult', 'run_ilc_bf']
 
@@ -47,16 +47,19 @@ class BasisIlc:
         Basis names (one theta per basis); default the paper's.
     coulomb_velocity : float
         Smoothing velocity of the ``coulomb`` basis [m/s].
+    ripple_period : float
+        Period of the ripple bases [m].
 
     """
 
     def __init__(self, sp, r, w_relative=1e-8, gain=1.0, bases=DEFAULT_BASES,
-                 coulomb_velocity=COULOMB_VELOCITY):
+                 coulomb_velocity=COULOMB_VELOCITY, ripple_period=RIPPLE_PERIOD):
         if not (w_relative >= 0.0 and math.isfinite(w_relative)):
             raise ValueError(f'w_relative = {w_relative!r} must be finite and >= 0')
         if not (0.0 < gain <= 1.0):
             raise ValueError(f'gain = {gain!r} must be in (0, 1]')
-        self.basis = feedforward_basis(r, sp.sample_time, bases, coulomb_velocity)
+        self.basis = feedforward_basis(r, sp.sample_time, bases, coulomb_velocity,
+                                       ripple_period)
         phi = sp.apply(self.basis).T  # (N, n): SP_hat Psi
         gram = phi.T @ phi
         w = w_relative * float(np.linalg.eigvalsh(gram)[-1])
@@ -122,7 +125,7 @@ class IlcBfResult:
 
 def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gain=1.0,
                progress=None, bases=DEFAULT_BASES, nonlinearity=None,
-               coulomb_velocity=COULOMB_VELOCITY):
+               coulomb_velocity=COULOMB_VELOCITY, ripple_period=RIPPLE_PERIOD):
     """
     Learn theta over trials with a trial runner.
 
@@ -154,6 +157,8 @@ def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gai
         update does not depend on it (see the module docstring).
     coulomb_velocity : float
         Smoothing velocity of the ``coulomb`` basis [m/s].
+    ripple_period : float
+        Period of the ripple bases [m].
 
     Returns
     -------
@@ -161,7 +166,7 @@ def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gai
         The learning history.
 
     """
-    learner = BasisIlc(sp, r, w_relative, gain, bases, coulomb_velocity)
+    learner = BasisIlc(sp, r, w_relative, gain, bases, coulomb_velocity, ripple_period)
     theta = np.asarray(theta0, dtype=float)
     described = {}
     if nonlinearity is not None:

@@ -63,7 +63,10 @@ class FitSteps:
         self.linear.preview_samples = self.wiener.preview_samples = drive
         self.models, self.models_skipped = None, ''
         try:
-            self.models = choose_model(sp, self.feedforward, r, self.candidates)
+            finite = [v for v in self.noilc_rms if math.isfinite(v)]
+            noise = min(finite) if finite else None  # NOILC's best rms, from the trials
+            self.models = choose_model(sp, self.feedforward, r, self.candidates,
+                                       noise_rms=noise)
         except ValueError as err:  # e.g. a one-move task: nothing to cross-validate on
             if 'cross-validation' not in str(err):
                 raise
@@ -194,7 +197,8 @@ class FitSteps:
                             phi=math.inf if phi is None else phi,
                             w_relative=self.ilc_bf_w_relative, progress=progress,
                             bases=fit.spec.bases, nonlinearity=fit.nonlinearity,
-                            coulomb_velocity=fit.spec.coulomb_velocity)
+                            coulomb_velocity=fit.spec.coulomb_velocity,
+                            ripple_period=fit.ripple_period)
         self.ilc_bf[f'model:{fit.spec.name}'] = result
         return result
 

@@ -13,16 +13,26 @@ from dataclasses import dataclass
 import math
 
 import numpy as np
+from scipy.stats import t as student_t
 
-from .bases import feedforward_basis
+from .bases import DEFAULT_BASES, feedforward_basis
 from .feedforward_models import _peak_of, DEFAULT_CANDIDATES, fit_model, parse_candidate
 from .wiener import _validate_fit_data, DOMAIN_MARGIN
 
-__all__ = ['TIE_TOLERANCE', 'move_windows', 'ModelChoice', 'choose_model']
+__all__ = ['TIE_TOLERANCE', 'SIGNIFICANCE', 'NOISE_TIE', 'move_windows', 'ModelChoice',
+           'choose_model', 'significance']
 
 
 #: Relative tie of the cross-validated cost within which fewer parameters win.
 TIE_TOLERANCE = 0.05
+
+#: Two-sided level of the jackknife t test of every basis beyond the paper's.
+SIGNIFICANCE = 0.95
+
+#: Absolute tie: held-out costs within this fraction of the mean square NOILC error per
+#: sample of the lowest one tie (an excess error below the noise is no reason for a
+#: parameter).
+NOISE_TIE = 0.25
 
 
 def move_windows(r, rest_tolerance=1e-9):
@@ -116,7 +126,8 @@ class ModelChoice:
 
 
 def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
-                 tie=TIE_TOLERANCE, margin=DOMAIN_MARGIN, progress=None):
+                 tie=TIE_TOLERANCE, margin=DOMAIN_MARGIN, progress=None,
+                 level=SIGNIFICANCE, noise_rms=None):
     """
     Fit every candidate and choose one by cross-validation over the moves.
 
@@ -128,10 +139,15 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
     ``||SP_hat f_NOILC||^2``, is the candidate's ``cv_relative``. The fold of
     the fastest move (highest peak acceleration) tests extrapolation in
     amplitude, the regime where the models differ most, and is reported on its
-    own (``cv_extrapolation``). The winner is the candidate with the fewest
+    own (``cv_extrapolation``). Only candidates whose every basis beyond the
+    paper's (velocity, acceleration) is significant enter the choice: a
+    jackknife t test over the folds' gains (:func:`significance`), so a basis
+    the data do not need (a ``coulomb`` gain of 1e-5 A on a friction-free
+    stage that lowers the cost by fitting the nominal model's error) cannot
+    win. The winner is the admissible candidate with the fewest
     parameters among those within ``(1 + tie)`` of the lowest ``cv_relative``
-    (plus ``1e-12`` absolute, for noise-free data), the lowest cost breaking
-    ties of equal size.
+    or within ``noise_rms`` (below; plus ``1e-12`` absolute, for noise-free
+    data), the lowest cost breaking ties of equal size.
 
     Why this and not an information criterion: the residual of the fit is a
     filtered, strongly coloured signal dominated by what the model cannot
@@ -160,6 +176,14 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
         Domain guard margin.
     progress : callable, optional
         ``progress(name, fit)`` after each candidate.
+    level : float
+        Two-sided level of the significance test of the added bases.
+    noise_rms : float, optional
+        The smallest rms error NOILC reached on the training task [m] (from the
+        trials): held-out costs within ``NOISE_TIE * noise_rms^2 * N`` of the
+        lowest tie as well, since f_NOILC carries the noise of its trials and
+        a model that predicts it better by less than the noise does not
+        track better.
 
     Returns
     -------
@@ -207,14 +231,71 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
         fit.cv = {'cost': float(sum(held)), 'relative': float(sum(held)) / energy,
                   'fold_costs': held, 'extrapolation_fold': extrapolation,
                   'extrapolation_relative': held[extrapolation] / energy,
-                  'theta_spread': spread}
+                  'theta_spread': spread,
+                  **significance(fit.theta, fold_theta, spec.bases, level)}
         fits[spec.name] = fit
         if progress is not None:
             progress(spec.name, fit)
-    best_cv = min(f.cv['relative'] for f in fits.values())
-    bound = (1.0 + tie) * best_cv + 1e-12
-    tied = [k for k, f in fits.items() if f.cv['relative'] <= bound]
-    best = min(tied, key=lambda k: (fits[k].n_parameters, fits[k].cv['relative']))
+    slack = 0.0 if noise_rms is None else NOISE_TIE * float(noise_rms) ** 2 * r.size / energy
+    best = _best(fits, tie, slack)
     criterion = (f'leave-one-move-out cross-validated control-relevant cost over {len(folds)} '
-                 f'moves; fewest parameters within {100.0 * tie:g} % of the lowest')
+                 f'moves among the models whose added bases are significant (jackknife over '
+                 f'the moves, two-sided {100.0 * level:g} %); fewest parameters within '
+                 f'{100.0 * tie:g} % of the lowest')
+    if noise_rms is not None:
+        criterion += (f' or within {NOISE_TIE:g} x the mean square NOILC error '
+                      f'({float(noise_rms):.3g} m rms) of it')
     return ModelChoice(fits=fits, best=best, folds=folds, tie=float(tie), criterion=criterion)
+
+
+def _best(fits, tie, slack=0.0):
+    """Fewest parameters within the tie of the lowest cv among the significant fits."""
+    admissible = {k: f for k, f in fits.items() if f.cv['significant']} or fits
+    best_cv = min(f.cv['relative'] for f in admissible.values())
+    bound = max((1.0 + tie) * best_cv, best_cv + slack) + 1e-12
+    tied = [k for k, f in admissible.items() if f.cv['relative'] <= bound]
+    return min(tied, key=lambda k: (fits[k].n_parameters, fits[k].cv['relative']))
+
+
+def significance(theta, fold_theta, bases, level=SIGNIFICANCE):
+    """
+    Jackknife t statistics of the gains of the bases the paper's model lacks.
+
+    The leave-one-move-out estimates ``theta_(i)`` of K folds give the
+    delete-one jackknife standard deviation ``sqrt((K - 1) / K sum_i (theta_(i)
+    - mean)^2)`` of each gain; ``t = |theta| / std`` is compared with the
+    Student quantile ``t_(K-1)`` of the two-sided ``level``. The moves, not the
+    samples, are the independent units, so the test holds for the coloured
+    residual where an F test over samples would not.
+
+    Parameters
+    ----------
+    theta : numpy.ndarray
+        The gains fitted on all the data, one per basis.
+    fold_theta : numpy.ndarray
+        The gains of each fold, shape ``(K, len(bases))``, K >= 2.
+    bases : sequence of str
+        Basis names.
+    level : float
+        Two-sided confidence level in (0, 1).
+
+    Returns
+    -------
+    dict
+        ``theta_t`` (one t per basis, None for velocity and acceleration),
+        ``t_critical`` and ``significant`` (every added basis's ``t >=
+        t_critical``; True without added bases).
+
+    """
+    fold_theta = np.asarray(fold_theta, dtype=float)
+    k = fold_theta.shape[0]
+    std = np.sqrt((k - 1) / k * np.sum((fold_theta - fold_theta.mean(axis=0)) ** 2, axis=0))
+    critical = float(student_t.ppf(0.5 + 0.5 * level, k - 1))
+    tvals = []
+    for name, value, s in zip(bases, np.asarray(theta, dtype=float), std):
+        if name in DEFAULT_BASES:
+            tvals.append(None)
+        else:
+            tvals.append(float(abs(value) / s) if s > 0.0 else math.inf)
+    return {'theta_t': tvals, 't_critical': critical,
+            'significant': all(t >= critical for t in tvals if t is not None)}

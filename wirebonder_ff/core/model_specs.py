@@ -37,7 +37,8 @@ def model_spec(fit, theta=None):
     theta = tuple(float(v) for v in (fit.theta if theta is None else theta))
     common = {'theta': theta, 'bases': fit.spec.bases,
               'coulomb_velocity': fit.spec.coulomb_velocity,
-              'preview_samples': int(fit.preview_samples)}
+              'preview_samples': int(fit.preview_samples),
+              'ripple_period': fit.ripple_period}
     params = fit.nonlinearity.parameters()
     name = fit.nonlinearity.name
     if name == 'identity' or (name in ('atanh', 'algebraic') and params['phi'] is None):
@@ -69,7 +70,8 @@ def controller_parameters(spec):
             'feedforward.phi': float(spec.phi), 'feedforward.knots': list(spec.knots),
             'feedforward.log_slopes': list(spec.log_slopes),
             'feedforward.coulomb_velocity': float(spec.coulomb_velocity),
-            'feedforward.preview_samples': int(spec.preview_samples)}
+            'feedforward.preview_samples': int(spec.preview_samples),
+            'feedforward.ripple_period': float(spec.ripple_period)}
 
 
 def restore_models(data):

@@ -13,7 +13,7 @@ one node's defaults.
 from dataclasses import dataclass
 import math
 
-from .bases import BASES, COULOMB_VELOCITY
+from .bases import BASES, COULOMB_VELOCITY, RIPPLE_PERIOD
 from .feedforward import FEEDFORWARD_MODES, FEEDFORWARD_NONLINEARITIES, MAX_PREVIEW
 from .feedforward_models import DEFAULT_CANDIDATES, parse_candidate
 from .saturation import SATURATION_SHAPES
@@ -147,7 +147,8 @@ PARAMETERS = {
            choices=FEEDFORWARD_MODES),
         _p('feedforward.theta', [0.0, 0.0],
            'one gain per feedforward.bases entry: [theta1 A s/m, theta2 A s^2/m] for the '
-           "paper's [velocity, acceleration]; coulomb [A], jerk [A s^3/m], snap [A s^4/m]",
+           "paper's [velocity, acceleration]; coulomb [A], jerk [A s^3/m], snap [A s^4/m], "
+           'ripple_sin / ripple_cos [A s^2/m]',
            -1e6, 1e6, max_length=len(BASES)),
         _p('feedforward.phi', 10.0, 'saturation parameter phi of the Wiener feedforward [A]',
            1e-6, 1e9),
@@ -169,6 +170,8 @@ PARAMETERS = {
         _p('feedforward.preview_samples', 0, 'preview of modes linear and wiener beyond '
            'servo.delay_samples: the identified drive delay model.delay_samples [samples]', 0,
            MAX_PREVIEW),
+        _p('feedforward.ripple_period', RIPPLE_PERIOD, 'period of the ripple_sin / ripple_cos '
+           'bases, acceleration x sin / cos(2 pi r / period) [m]', 1e-6, 1e3),
         _p('monitoring.publish', True, 'publish reference, tracking_error, feedforward'),
         _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
         _p('stall_timeout', 5.0, 'abort a trial when no encoder sample came for this long [s]',
