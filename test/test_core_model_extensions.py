@@ -1,21 +1,28 @@
 """
-Feedforward models beyond the paper: drive-delay preview, more bases, the choice.
+Feedforward models beyond the paper: drive-delay preview, ripple bases, the choice.
 
 Closed forms: a NOILC result that is exactly a model's f through a delayed drive is
 fitted back to its parameters only when F(theta) previews the drive delay, and the
-controller applies that preview (``feedforward.preview_samples``).
+controller applies that preview (``feedforward.preview_samples``); the ripple rows
+and a ripple model's period and gains fitted back from its noise-free f; the
+jackknife t of the added bases against its formula; the choice rule on stubs.
 """
 
 from dataclasses import replace
 
 import numpy as np
-from wirebonder_ff.core.bases import feedforward_basis
-from wirebonder_ff.core.config import gains_from, task_from
+from numpy.testing import assert_allclose
+import pytest
+from wirebonder_ff.core.bases import feedforward_basis, feedforward_operator, operator_jacobian
+from wirebonder_ff.core.config import config_from_dict, gains_from, task_from
 from wirebonder_ff.core.feedforward import compute_feedforward, preview
+from wirebonder_ff.core.feedforward_models import fit_model, model_feedforward, ModelFit, ModelSpec
 from wirebonder_ff.core.learning import FeedforwardLearner
-from wirebonder_ff.core.model_specs import controller_parameters
+from wirebonder_ff.core.model_choice import _best, significance
+from wirebonder_ff.core.model_specs import controller_parameters, model_spec
 from wirebonder_ff.core.parameter_table import node_defaults
-from wirebonder_ff.core.reference import task_reference
+from wirebonder_ff.core.reference import task_reference, TaskSpec
+from wirebonder_ff.core.sensitivity import ProcessSensitivity
 from wirebonder_ff.core.wiener import wiener_feedforward
 from wirebonder_ff.nodes.controller import trial_inputs
 
@@ -58,3 +65,82 @@ def test_fit_previews_the_identified_drive_delay_and_the_controller_applies_it()
     # ... and a spec without preview_samples is what the controller ran before.
     plain, _ = compute_feedforward(replace(spec, preview_samples=0), r, TS, d)
     assert np.max(np.abs(plain - f)) > 1e-3 * np.max(np.abs(f))
+
+
+# ------------------------------------------------------------------- ripple bases
+
+def _sp():
+    config = config_from_dict({})
+    return ProcessSensitivity.from_models(config.nominal_model, config.gains)
+
+
+def test_ripple_rows_divide_the_others_exactly():
+    r = task_reference(TaskSpec(), TS)
+    bases = ('velocity', 'acceleration', 'ripple_sin', 'ripple_cos')
+    rows = feedforward_basis(r, TS, bases, ripple_period=0.025)
+    mid = 0.5 * (r + np.append(r[1:], r[-1]))
+    assert_allclose(rows[2], np.sin(2 * np.pi * mid / 0.025), rtol=0, atol=1e-12)
+    assert_allclose(rows[3], np.cos(2 * np.pi * mid / 0.025), rtol=0, atol=1e-12)
+    theta = np.array([0.2, 0.06, 0.03, -0.04])
+    x, jac = operator_jacobian(theta, rows, bases)
+    den = 1 + 0.03 * rows[2] - 0.04 * rows[3]
+    assert_allclose(x, (0.2 * rows[0] + 0.06 * rows[1]) / den, rtol=1e-13)
+    assert np.array_equal(feedforward_operator(theta, rows, bases), x)
+    for i in range(4):  # central differences
+        step = np.zeros(4)
+        step[i] = 1e-6 * max(abs(theta[i]), 1e-3)
+        num = (operator_jacobian(theta + step, rows, bases)[0]
+               - operator_jacobian(theta - step, rows, bases)[0]) / (2 * step[i])
+        assert_allclose(jac[i], num, rtol=1e-6, atol=1e-9 * np.max(np.abs(num)))
+    with pytest.raises(ValueError, match='ripple_period'):
+        feedforward_basis(r, TS, ('ripple_sin',), ripple_period=0.0)
+
+
+def test_fit_estimates_the_ripple_period_and_gains_of_a_ripple_model():
+    """Noise-free f of a ripple model: the period and theta come back."""
+    r = task_reference(TaskSpec(distances=(0.01, 0.01), accelerations=(40.0, 80.0)), TS)
+    bases = ('velocity', 'acceleration', 'ripple_sin', 'ripple_cos')
+    theta = np.array([0.2, 0.06, 0.03, -0.04])  # 5 % ripple at a 27 mm period
+    f, _ = model_feedforward(r, TS, bases, theta, 'atanh', {'phi': 10.0}, ripple_period=0.027)
+    fit = fit_model(_sp(), f, r, ModelSpec('ripple', bases, 'atanh'), grid_points=8)
+    assert abs(fit.ripple_period / 0.027 - 1) < 1e-4
+    assert_allclose(fit.theta, theta, rtol=1e-3)
+    assert fit.n_parameters == 6 and fit.relative_cost < 1e-12
+    back = ModelFit.from_dict('ripple', fit.as_dict())
+    assert back.ripple_period == fit.ripple_period
+    assert np.array_equal(back.feedforward(r, TS)[0], fit.feedforward(r, TS)[0])
+    spec = model_spec(fit)
+    assert spec.ripple_period == fit.ripple_period
+    assert_allclose(compute_feedforward(spec, r, TS)[0], f, rtol=0, atol=1e-5 * np.ptp(f))
+
+
+# ------------------------------------------------------------------------- choice
+
+def test_significance_is_the_jackknife_t_of_the_added_gains():
+    folds = np.array([[0.2, 0.06, 1.0], [0.21, 0.06, 1.2], [0.2, 0.061, 0.8],
+                      [0.19, 0.06, 1.1]])
+    out = significance([0.2, 0.06, 1.05], folds, ('velocity', 'acceleration', 'coulomb'))
+    dev = folds[:, 2] - folds[:, 2].mean()
+    std = np.sqrt(3 / 4 * np.sum(dev ** 2))
+    assert out['theta_t'][:2] == [None, None]
+    assert_allclose(out['theta_t'][2], 1.05 / std, rtol=1e-12)
+    assert_allclose(out['t_critical'], 3.182446305284263, rtol=1e-9)  # t_3, 97.5 %
+    assert out['significant'] == (1.05 / std >= out['t_critical'])
+    small = significance([0.2, 0.06, 0.1], folds, ('velocity', 'acceleration', 'coulomb'))
+    assert not small['significant']
+
+
+class _Fit:
+
+    def __init__(self, cv, n, significant=True):
+        self.cv = {'relative': cv, 'significant': significant}
+        self.n_parameters = n
+
+
+def test_choice_skips_insignificant_models_and_ties_within_the_noise():
+    fits = {'paper': _Fit(1.0e-6, 3), 'jerk': _Fit(0.8e-6, 4),
+            'coulomb': _Fit(0.5e-6, 4, False)}
+    assert _best(fits, 0.05) == 'jerk'  # coulomb is lower but not significant
+    assert _best(fits, 0.05, slack=0.19e-6) == 'jerk'
+    assert _best(fits, 0.05, slack=0.21e-6) == 'paper'  # the gain is below the noise
+    assert _best({'a': _Fit(1.0, 3, False), 'b': _Fit(2.0, 2, False)}, 0.05) == 'a'

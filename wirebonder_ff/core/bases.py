@@ -29,7 +29,8 @@ import math
 import numpy as np
 
 __all__ = ['BASES', 'DEFAULT_BASES', 'COULOMB_VELOCITY', 'RIPPLE_BASES', 'RIPPLE_PERIOD',
-           'feedforward_basis', 'validate_bases', 'feedforward_operator']
+           'RIPPLE_FLOOR', 'feedforward_basis', 'validate_bases', 'feedforward_operator',
+           'operator_jacobian']
 
 
 _ACCEL_TAPS = np.array([-1.0, 7.0, -6.0, -6.0, 7.0, -1.0]) / 8.0  # r_k+3 ... r_k-2
@@ -49,8 +50,11 @@ _STENCILS = {'acceleration': (_ACCEL_TAPS, 3, 2), 'jerk': (_JERK_TAPS, 3, 3),
 #: Basis names of :func:`feedforward_basis`.
 BASES = ('velocity', 'acceleration', 'coulomb', 'jerk', 'snap', 'ripple_sin', 'ripple_cos')
 
-#: The force-ripple bases: acceleration times sin / cos of 2 pi r / ripple_period.
+#: The force-ripple bases: sin / cos of 2 pi r / ripple_period, dividing the others.
 RIPPLE_BASES = ('ripple_sin', 'ripple_cos')
+
+#: Smallest ``1 + c . w`` of the ripple modulation (guards the division).
+RIPPLE_FLOOR = 0.5
 
 #: Default period of the ripple bases [m].
 RIPPLE_PERIOD = 0.02
@@ -82,11 +86,12 @@ def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
     - ``snap``: ``(-1, 8, -18, 11, 11, -18, 8, -1) / (6 Ts^4)`` on ``r_k+4 .. r_k-3``;
     - ``coulomb``: ``tanh(v_k / coulomb_velocity)``, the smoothed sign of the
       velocity row (dimensionless, so its theta is a current [A]);
-    - ``ripple_sin``, ``ripple_cos``: the acceleration row times ``sin`` /
-      ``cos(2 pi rbar_k / ripple_period)``, ``rbar_k = (r_k + r_k+1) / 2`` the
-      position at the middle of the hold interval: a motor constant
-      ``Kf (1 + a sin(2 pi p / P + phase))`` needs ``theta2 a (1 - a sin(...))``
-      to first order in the ripple a.
+    - ``ripple_sin``, ``ripple_cos``: ``w = sin`` / ``cos(2 pi rbar_k /
+      ripple_period)``, ``rbar_k = (r_k + r_k+1) / 2`` the position at the
+      middle of the hold interval. They do not add: their gains c divide the
+      other rows, ``x = (sum theta_i Psi_i) / (1 + c . w)``
+      (:func:`feedforward_operator`), the exact inverse of a motor constant
+      ``Kf (1 + a sin(2 pi p / P + phase))``.
 
     Parameters
     ----------
@@ -106,7 +111,7 @@ def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
     -------
     numpy.ndarray
         Shape ``(len(bases), N)``: velocity [m/s], acceleration [m/s^2], jerk
-        [m/s^3], snap [m/s^4], coulomb [-], ripple rows [m/s^2].
+        [m/s^3], snap [m/s^4], coulomb [-], ripple rows [-].
 
     """
     r = np.asarray(r, dtype=float)
@@ -127,8 +132,7 @@ def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
             basis[row] = vel if name == 'velocity' else np.tanh(vel / coulomb_velocity)
         elif name in RIPPLE_BASES:
             angle = np.pi * (ext[3:n + 3] + ext[4:n + 4]) / ripple_period  # 2 pi rbar / P
-            wave = np.sin(angle) if name == 'ripple_sin' else np.cos(angle)
-            basis[row] = wave * _stencil(ext, n, 'acceleration', sample_time)
+            basis[row] = np.sin(angle) if name == 'ripple_sin' else np.cos(angle)
         else:
             basis[row] = _stencil(ext, n, name, sample_time)
     return basis
@@ -176,9 +180,13 @@ def validate_bases(bases):
     return bases
 
 
-def feedforward_operator(theta, basis):
+def feedforward_operator(theta, basis, bases=None):
     """
     ``F(theta) r = theta1 v + theta2 a`` (eq. 12), or ``Psi(r) theta`` for any basis [A].
+
+    With ripple rows (``bases`` naming them) the result is
+    ``(sum of the other rows' theta_i Psi_i) / (1 + c . w)``, c the ripple rows'
+    gains and w their rows (:func:`operator_jacobian` has the derivatives).
 
     Parameters
     ----------
@@ -187,6 +195,8 @@ def feedforward_operator(theta, basis):
         acceleration [A s^2/m] gains.
     basis : numpy.ndarray
         ``feedforward_basis(r, Ts, bases)``, shape ``(len(theta), N)``.
+    bases : sequence of str, optional
+        The rows' names; needed only when some are ripple rows.
 
     Returns
     -------
@@ -194,6 +204,8 @@ def feedforward_operator(theta, basis):
         Shape ``(N,)``.
 
     """
+    if bases is not None and any(b in RIPPLE_BASES for b in bases):
+        return operator_jacobian(theta, basis, bases)[0]
     theta = np.asarray(theta, dtype=float)
     if theta.shape != (len(basis),):
         raise ValueError(f'theta has {theta.size} values, the basis {len(basis)} rows')
@@ -201,3 +213,41 @@ def feedforward_operator(theta, basis):
     for i in range(2, theta.size):
         out = out + theta[i] * basis[i]
     return out
+
+
+def operator_jacobian(theta, basis, bases):
+    """
+    Return the feedforward operator and its derivatives with respect to theta.
+
+    Parameters
+    ----------
+    theta : array_like
+        One gain per row.
+    basis : numpy.ndarray
+        ``feedforward_basis(r, Ts, bases)``, shape ``(len(theta), N)``.
+    bases : sequence of str
+        The rows' names.
+
+    Returns
+    -------
+    x : numpy.ndarray
+        ``(sum_i theta_i Psi_i) / (1 + c . w)`` over the non-ripple rows i and
+        the ripple rows (gains c, rows w), shape ``(N,)``; ``1 + c . w`` is
+        kept >= :data:`RIPPLE_FLOOR`.
+    jacobian : numpy.ndarray
+        ``dx / dtheta``, shape ``(len(theta), N)``: ``Psi_i / (1 + c . w)``
+        for a non-ripple row, ``-x w_j / (1 + c . w)`` for a ripple row.
+
+    """
+    theta = np.asarray(theta, dtype=float)
+    if theta.shape != (len(basis),) or len(bases) != len(basis):
+        raise ValueError(f'theta has {theta.size} values, the basis {len(basis)} rows')
+    ripple = np.array([b in RIPPLE_BASES for b in bases])
+    num = theta[~ripple] @ basis[~ripple]
+    den = np.maximum(1.0 + theta[ripple] @ basis[ripple], RIPPLE_FLOOR) if ripple.any() \
+        else np.ones_like(num)
+    x = num / den
+    jac = np.empty_like(basis)
+    jac[~ripple] = basis[~ripple] / den
+    jac[ripple] = -basis[ripple] * (x / den)
+    return x, jac

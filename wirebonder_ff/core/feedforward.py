@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
-                    RIPPLE_PERIOD, validate_bases)
+                    RIPPLE_BASES, RIPPLE_PERIOD, validate_bases)
 from .nonlinearity import make_nonlinearity
 from .wiener import wiener_feedforward
 
@@ -228,7 +228,7 @@ def compute_feedforward(spec, r, sample_time, delay_samples=0):
     basis = feedforward_basis(preview(r, delay_samples + spec.preview_samples), sample_time,
                               spec.bases, spec.coulomb_velocity, spec.ripple_period)
     if spec.mode == 'linear':
-        return feedforward_operator(spec.theta, basis), 0
-    if spec.nonlinearity == 'atanh':  # the paper's: as it always was
-        return wiener_feedforward(spec.theta, spec.phi, basis)
-    return spec.h()(feedforward_operator(spec.theta, basis))
+        return feedforward_operator(spec.theta, basis, spec.bases), 0
+    if spec.nonlinearity == 'atanh' and not any(b in RIPPLE_BASES for b in spec.bases):
+        return wiener_feedforward(spec.theta, spec.phi, basis)  # the paper's, as it always was
+    return spec.h()(feedforward_operator(spec.theta, basis, spec.bases))

@@ -27,7 +27,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
-                    RIPPLE_BASES, RIPPLE_PERIOD, validate_bases)
+                    operator_jacobian, RIPPLE_BASES, RIPPLE_PERIOD, validate_bases)
 from .nonlinearity import make_nonlinearity, Monotone, NONLINEARITIES
 from .ripple import search_period
 from .wiener import _validate_fit_data, DOMAIN_MARGIN, gauss_newton
@@ -206,7 +206,7 @@ def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
     if theta.shape != (len(basis),) or not np.all(np.isfinite(theta)):
         raise ValueError(f'feedforward.theta = {theta.tolist()} must be {len(basis)} finite '
                          f'values, one per basis {list(bases)}')
-    return h(feedforward_operator(theta, basis), margin)
+    return h(feedforward_operator(theta, basis, bases), margin)
 
 
 @dataclass
@@ -311,7 +311,7 @@ class ModelFit:
 class _ModelProblem:
     """Scaled, weighted residuals ``w SP_hat (f - h(Psi theta)) / sigma`` and Jacobian."""
 
-    def __init__(self, sp, f_target, basis, margin, weights):
+    def __init__(self, sp, f_target, basis, margin, weights, bases=None):
         self.sp = sp
         self.scale = 1.0 / sp.gain_scale
         self.w = weights
@@ -321,15 +321,20 @@ class _ModelProblem:
         self.basis = basis
         self.margin = margin
         self.nb = len(basis)
+        self.bases = bases if bases is not None and any(b in RIPPLE_BASES for b in bases) \
+            else None  # only a ripple model needs the names (its operator is not linear)
 
     def residual_and_jacobian(self, theta, h, with_p=True):
-        x = feedforward_operator(theta, self.basis)
+        if self.bases is None:
+            x, dx = feedforward_operator(theta, self.basis), self.basis
+        else:
+            x, dx = operator_jacobian(theta, self.basis, self.bases)
         hx, dh_dx, dh_dp, clipped = h.derivatives(x, self.margin)
         n_p = dh_dp.shape[0] if with_p else 0
         stacked = np.empty((1 + self.nb + n_p, x.size))
         stacked[0] = hx
         for i in range(self.nb):
-            np.multiply(dh_dx, self.basis[i], out=stacked[1 + i])
+            np.multiply(dh_dx, dx[i], out=stacked[1 + i])
         if n_p:
             stacked[1 + self.nb:] = dh_dp
         filtered = self.sp.apply(stacked)
@@ -413,8 +418,19 @@ def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.
             raise ValueError('weights must be finite, >= 0, not all zero, one per sample')
     period, period_grid = spec.ripple_period, {}
     if spec.ripple and period == 0.0:
-        period, period_grid = _estimate_period(sp, f_target, r, spec, weights, grid_points,
-                                               phi_range, margin)
+        # The model without ripple bases gives h and theta; the cost per period with h
+        # fixed gives the period; a second, local pass with the h fitted there refines it.
+        rigid = replace(spec, bases=tuple(b for b in spec.bases if b not in RIPPLE_BASES))
+        fit = _fit_at(sp, f_target, r, rigid, weights, grid_points, phi_range, margin)
+        theta = np.zeros(len(spec.bases))
+        theta[[spec.bases.index(b) for b in rigid.bases]] = fit.theta
+        period, grid = search_period(_period_cost(sp, f_target, r, spec, weights, margin,
+                                                  theta, fit.nonlinearity), float(np.ptp(r)))
+        period_grid = {'ripple_period': grid['period'], 'ripple_cost': grid['cost']}
+        fit = _fit_at(sp, f_target, r, spec, weights, grid_points, phi_range, margin, period)
+        period, _ = search_period(_period_cost(sp, f_target, r, spec, weights, margin,
+                                               fit.theta, fit.nonlinearity), period,
+                                  (1.0 / 1.05, 1.05), 3)
     fit = _fit_at(sp, f_target, r, spec, weights, grid_points, phi_range, margin,
                   period or RIPPLE_PERIOD)
     fit.grid.update(period_grid)
@@ -422,21 +438,14 @@ def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.
     return fit
 
 
-def _estimate_period(sp, f_target, r, spec, weights, grid_points, phi_range, margin):
-    """Ripple period: the model without ripple bases, then its cost per period."""
-    rigid = replace(spec, bases=tuple(b for b in spec.bases if b not in RIPPLE_BASES))
-    start = _fit_at(sp, f_target, r, rigid, weights, grid_points, phi_range, margin)
-    theta0 = np.zeros(len(spec.bases))
-    theta0[[spec.bases.index(b) for b in rigid.bases]] = start.theta
-
+def _period_cost(sp, f_target, r, spec, weights, margin, theta, h):
+    """Return ``cost(period)``: Gauss-Newton on theta with h fixed, ripple rows at the period."""
     def cost_at(period):
         basis = feedforward_basis(r, sp.sample_time, spec.bases, spec.coulomb_velocity,
                                   period)
-        return _ModelProblem(sp, f_target, basis, margin, weights).theta_for_h(
-            theta0, start.nonlinearity, iterations=8)[1]
-
-    period, grid = search_period(cost_at, float(np.ptp(r)))
-    return period, {'ripple_period': grid['period'], 'ripple_cost': grid['cost']}
+        return _ModelProblem(sp, f_target, basis, margin, weights, spec.bases).theta_for_h(
+            theta, h, iterations=8)[1]
+    return cost_at
 
 
 def _fit_at(sp, f_target, r, spec, weights, grid_points, phi_range, margin,
@@ -444,7 +453,7 @@ def _fit_at(sp, f_target, r, spec, weights, grid_points, phi_range, margin,
     """Fit one model class with its ripple period given."""
     basis = feedforward_basis(r, sp.sample_time, spec.bases, spec.coulomb_velocity,
                               ripple_period)
-    prob = _ModelProblem(sp, f_target, basis, margin, weights)
+    prob = _ModelProblem(sp, f_target, basis, margin, weights, spec.bases)
     nb = len(basis)
     # Linear start: exact least squares.
     _, jac_lin, _ = prob.residual_and_jacobian(np.zeros(nb), make_nonlinearity('identity'))
@@ -514,7 +523,7 @@ def _fit_monotone(prob, spec, f_target, r, weights, theta_lin, best, grid_points
                                           grid_points, phi_range)
         starts.append((theta, h.mu, name))
     # Knots span the data: the largest |x| of the best start (the saturating fits shrink x).
-    peaks = [_peak_of(feedforward_operator(th, prob.basis)) for th, _, _ in starts]
+    peaks = [_peak_of(feedforward_operator(th, prob.basis, prob.bases)) for th, _, _ in starts]
     peak = max(min(peaks), 1e-12)
     template = Monotone.spanning(peak * 1.02, spec.knots)
     lower_q, upper_q = template.bounds

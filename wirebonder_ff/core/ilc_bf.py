@@ -24,7 +24,8 @@ import math
 
 import numpy as np
 
-from .bases import COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, RIPPLE_PERIOD
+from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, operator_jacobian,
+                    RIPPLE_BASES, RIPPLE_PERIOD)
 
 __all__ = ['BasisIlc', 'IlcBfResult', 'run_ilc_bf']
 
@@ -49,17 +50,24 @@ class BasisIlc:
         Smoothing velocity of the ``coulomb`` basis [m/s].
     ripple_period : float
         Period of the ripple bases [m].
+    theta0 : array_like, optional
+        With ripple bases (whose gains divide the others, so x is not linear in
+        theta) the update uses the Jacobian ``dx / dtheta`` at ``theta0``.
 
     """
 
     def __init__(self, sp, r, w_relative=1e-8, gain=1.0, bases=DEFAULT_BASES,
-                 coulomb_velocity=COULOMB_VELOCITY, ripple_period=RIPPLE_PERIOD):
+                 coulomb_velocity=COULOMB_VELOCITY, ripple_period=RIPPLE_PERIOD, theta0=None):
         if not (w_relative >= 0.0 and math.isfinite(w_relative)):
             raise ValueError(f'w_relative = {w_relative!r} must be finite and >= 0')
         if not (0.0 < gain <= 1.0):
             raise ValueError(f'gain = {gain!r} must be in (0, 1]')
         self.basis = feedforward_basis(r, sp.sample_time, bases, coulomb_velocity,
                                        ripple_period)
+        if any(b in RIPPLE_BASES for b in bases):
+            if theta0 is None:
+                raise ValueError('ILC-BF with ripple bases needs theta0 (its Jacobian)')
+            self.basis = operator_jacobian(theta0, self.basis, tuple(bases))[1]
         phi = sp.apply(self.basis).T  # (N, n): SP_hat Psi
         gram = phi.T @ phi
         w = w_relative * float(np.linalg.eigvalsh(gram)[-1])
@@ -166,7 +174,8 @@ def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gai
         The learning history.
 
     """
-    learner = BasisIlc(sp, r, w_relative, gain, bases, coulomb_velocity, ripple_period)
+    learner = BasisIlc(sp, r, w_relative, gain, bases, coulomb_velocity, ripple_period,
+                       theta0)
     theta = np.asarray(theta0, dtype=float)
     described = {}
     if nonlinearity is not None:
