@@ -5,7 +5,8 @@ Closed forms: a NOILC result that is exactly a model's f through a delayed drive
 fitted back to its parameters only when F(theta) previews the drive delay, and the
 controller applies that preview (``feedforward.preview_samples``); the ripple rows
 and a ripple model's period and gains fitted back from its noise-free f; the
-jackknife t of the added bases against its formula; the choice rule on stubs.
+jackknife t of the added bases against its formula; the choice rule on stubs; the
+learned_params.yaml of any model read back as the same controller feedforward.
 """
 
 from dataclasses import replace
@@ -14,8 +15,8 @@ import numpy as np
 from numpy.testing import assert_allclose
 import pytest
 from wirebonder_ff.core.bases import feedforward_basis, feedforward_operator, operator_jacobian
-from wirebonder_ff.core.config import config_from_dict, gains_from, task_from
-from wirebonder_ff.core.feedforward import compute_feedforward, preview
+from wirebonder_ff.core.config import config_from_dict, feedforward_from, gains_from, task_from
+from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec, preview
 from wirebonder_ff.core.feedforward_models import fit_model, model_feedforward, ModelFit, ModelSpec
 from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.model_choice import _best, significance
@@ -24,6 +25,7 @@ from wirebonder_ff.core.parameter_table import node_defaults
 from wirebonder_ff.core.reference import task_reference, TaskSpec
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
 from wirebonder_ff.core.wiener import wiener_feedforward
+from wirebonder_ff.learned_params import read_learned_params, write_spec_params
 from wirebonder_ff.nodes.controller import trial_inputs
 
 TS = 5e-4
@@ -144,3 +146,22 @@ def test_choice_skips_insignificant_models_and_ties_within_the_noise():
     assert _best(fits, 0.05, slack=0.19e-6) == 'jerk'
     assert _best(fits, 0.05, slack=0.21e-6) == 'paper'  # the gain is below the noise
     assert _best({'a': _Fit(1.0, 3, False), 'b': _Fit(2.0, 2, False)}, 0.05) == 'a'
+
+
+# ------------------------------------------------------------ learned_params.yaml
+
+def test_learned_params_file_runs_any_chosen_model_and_the_papers_in_its_old_form(tmp_path):
+    ripple = FeedforwardSpec('wiener', theta=(0.2, 0.06, 1e-6, 0.03, -0.04),
+                             bases=('velocity', 'acceleration', 'jerk', 'ripple_sin',
+                                    'ripple_cos'), nonlinearity='algebraic', phi=11.0,
+                             ripple_period=0.031, preview_samples=1)
+    key, values = read_learned_params(write_spec_params(tmp_path / 'a.yaml', ripple))
+    assert key == 'controller'
+    assert feedforward_from({**node_defaults('controller'), **values}) == ripple
+    paper = FeedforwardSpec('wiener', theta=(0.2, 0.06), phi=10.0)
+    _, values = read_learned_params(write_spec_params(tmp_path / 'b.yaml', paper))
+    assert values == {'feedforward.mode': 'wiener', 'feedforward.theta': [0.2, 0.06],
+                      'feedforward.phi': 10.0}
+    _, values = read_learned_params(write_spec_params(
+        tmp_path / 'c.yaml', replace(paper, preview_samples=2)))
+    assert values['feedforward.preview_samples'] == 2 and len(values) == 4

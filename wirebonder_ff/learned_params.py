@@ -26,10 +26,12 @@ import tempfile
 import yaml
 
 from .core.bases import DEFAULT_BASES
+from .core.model_specs import controller_parameters
 from .core.parameter_table import check_value
 
-__all__ = ['FILE_NAME', 'controller_key', 'learned_params', 'write_learned_params',
-           'read_learned_params', 'write_fit_params']
+__all__ = ['FILE_NAME', 'controller_key', 'learned_params', 'learned_spec_params',
+           'write_learned_params', 'write_spec_params', 'read_learned_params',
+           'write_fit_params']
 
 FILE_NAME = 'learned_params.yaml'
 
@@ -95,6 +97,42 @@ def learned_params(mode, theta, phi=None):
     return {k: check_value('controller', k, v) for k, v in values.items()}
 
 
+def learned_spec_params(spec):
+    """
+    Return the validated controller parameters of a learned FeedforwardSpec, any model.
+
+    The paper's class (``[velocity, acceleration]``, ``atanh``) gives the paper's form of
+    :func:`learned_params` (plus ``feedforward.preview_samples`` when it is not 0); any
+    other model every ``feedforward.*`` parameter it runs with (bases, nonlinearity and its
+    parameters, coulomb velocity, ripple period, preview).
+
+    Parameters
+    ----------
+    spec : wirebonder_ff.core.feedforward.FeedforwardSpec
+        Mode ``wiener`` or ``linear``.
+
+    Returns
+    -------
+    dict
+
+    """
+    if spec.mode not in ('wiener', 'linear'):
+        raise ValueError(f'a learned feedforward is wiener or linear, not {spec.mode!r}')
+    if tuple(spec.bases) == DEFAULT_BASES and spec.nonlinearity == 'atanh':
+        values = learned_params(spec.mode, spec.theta, spec.phi if spec.mode == 'wiener'
+                                else None)
+        if spec.preview_samples:
+            values['feedforward.preview_samples'] = check_value(
+                'controller', 'feedforward.preview_samples', int(spec.preview_samples))
+        return values
+    return {k: check_value('controller', k, v) for k, v in controller_parameters(spec).items()}
+
+
+def write_spec_params(path, spec, node_key='controller'):
+    """Write ``learned_params.yaml`` of a FeedforwardSpec (:func:`learned_spec_params`)."""
+    return _write(Path(path), learned_spec_params(spec), node_key)
+
+
 def write_learned_params(path, mode, theta, phi=None, node_key='controller'):
     """
     Write ``learned_params.yaml`` atomically (temporary file, fsync, rename).
@@ -114,8 +152,11 @@ def write_learned_params(path, mode, theta, phi=None, node_key='controller'):
         ``path``.
 
     """
-    path = Path(path)
-    values = learned_params(mode, theta, phi)
+    return _write(Path(path), learned_params(mode, theta, phi), node_key)
+
+
+def _write(path, values, node_key):
+    """Write one controller block of ``values`` atomically."""
     text = ('# Learned feedforward of wirebonder_ff: pass after the configuration,\n'
             '#   --params-file config/wirebonder_ff.yaml --params-file ' f'{path.name}\n'
             + yaml.safe_dump({node_key: {'ros__parameters': values}}, sort_keys=False,

@@ -78,15 +78,17 @@ import time
 import numpy as np
 
 from . import __version__
-from .core.bases import feedforward_basis
+from .core.bases import DEFAULT_BASES, feedforward_basis
 from .core.config import load_config
 from .core.feedforward import FeedforwardSpec
+from .core.feedforward_models import ModelFit
+from .core.model_specs import model_spec
 from .core.sensitivity import ProcessSensitivity
 from .core.wiener import cost_landscape
 from .figures import make_figures
 from .identify_report import (bode_signals, identification_step, identified_model,
                               write_bode)
-from .learned_params import FILE_NAME, write_fit_params
+from .learned_params import FILE_NAME, write_spec_params
 from .offline_driver import OfflineDriver
 from .recording import record_driver, TrialBagWriter
 from .report import target_rows, targets_table, write_report, write_results
@@ -156,6 +158,21 @@ def _spec_of(fit):
                                preview_samples=preview_samples)
     return FeedforwardSpec('wiener', theta=tuple(fit['theta']), phi=fit['phi'],
                            preview_samples=preview_samples)
+
+
+def chosen_spec(results):
+    """
+    Return the FeedforwardSpec of the chosen model of a run (for ``learned_params.yaml``).
+
+    The paper's fit (``wiener_fit``) when the best model is the paper's class or no
+    model was chosen, else the best model's fit as the controller runs it.
+    """
+    best = results.get('best_model')
+    entry = (results.get('models') or {}).get(best)
+    if entry is None or (tuple(entry['bases']) == DEFAULT_BASES and
+                         entry['nonlinearity'] == 'atanh'):
+        return _spec_of(results['wiener_fit'])
+    return model_spec(ModelFit.from_dict(best, entry))
 
 
 def _checked_trial(driver, spec):
@@ -381,7 +398,7 @@ def _run(args, config, output, progress):
                 detach()
     finally:
         driver.close()
-    write_fit_params(output / FILE_NAME, results['wiener_fit'])
+    write_spec_params(output / FILE_NAME, chosen_spec(results))
     write_results(results, output)
     make_figures(results, results['signals'], output)
     write_bode(results['signals'], output)

@@ -117,6 +117,7 @@ CANDIDATES = {
     'coulomb_algebraic': ModelSpec('coulomb_algebraic', _VAC, 'algebraic'),
     'monotone': ModelSpec('monotone', _VA, 'monotone'),
     'coulomb_monotone': ModelSpec('coulomb_monotone', _VAC, 'monotone'),
+    'monotone8': ModelSpec('monotone8', _VA, 'monotone', knots=8),
     'jerk': ModelSpec('jerk', _VA + ('jerk',), 'atanh'),
     'flex': ModelSpec('flex', _VA + ('jerk', 'snap'), 'atanh'),
     'ripple': ModelSpec('ripple', _VA + RIPPLE_BASES, 'atanh'),
@@ -126,14 +127,14 @@ CANDIDATES = {
 #: The default ``fit.candidates``: the paper's model, the linear one it replaces, one model
 #: per deviation of the plant from it (Coulomb friction; a saturation that is not a tanh;
 #: a current-loop lag: jerk; a flexible mode: jerk and snap, the rigid-plus-mode inverse
-#: ``m (a + 2 zeta / w j + snap / w^2)``; a force ripple: acceleration x sin / cos of the
-#: position over a period estimated from the data), all at once, and the learned monotone
-#: inverse for
-#: a saturation of no known shape. On the rigid stage jerk and snap only fit noise: the
-#: significance test of :func:`~wirebonder_ff.core.model_choice.choose_model` keeps them out.
+#: ``m (a + 2 zeta / w j + snap / w^2)``; a force ripple: the rigid rows divided by
+#: ``1 + c . (sin, cos)(2 pi r / P)``, P estimated from the data), all at once, and the
+#: learned monotone inverse (4 knots with Coulomb friction, 8 without) for a saturation of
+#: no known shape. On the rigid stage jerk and snap only fit f_NOILC's own small
+#: systematic errors: the choice rule (significance, noise tie) keeps them out.
 DEFAULT_CANDIDATES = tuple(CANDIDATES[k] for k in
                            ('paper', 'linear', 'coulomb', 'algebraic', 'coulomb_algebraic',
-                            'coulomb_monotone', 'jerk', 'flex', 'ripple', 'full'))
+                            'coulomb_monotone', 'monotone8', 'jerk', 'flex', 'ripple', 'full'))
 
 
 def parse_candidate(text):

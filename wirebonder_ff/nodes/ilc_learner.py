@@ -49,11 +49,12 @@ from .executors import run_node
 from .identification_service import identify_call, robustness_summary
 from .messages import publish_status, yaml_reply
 from .parameters import check_overrides, declare_from_table, ParameterGuard
+from ..core.feedforward import FeedforwardSpec
 from ..core.learning import FeedforwardLearner, LearningError
 from ..core.model_specs import controller_parameters, model_spec
 from ..core.persistence import clear_state, load_state, move_aside, save_state, StateError
 from ..core.state_context import check_learned_state
-from ..learned_params import controller_key, FILE_NAME, write_learned_params
+from ..learned_params import controller_key, FILE_NAME, write_spec_params
 from ..processes import ILC_LEARNER
 from ..recording import recorded
 
@@ -226,8 +227,9 @@ class IlcLearnerNode(Node):
         fit = self.learner.fit(self.backend.sample_time, self.backend.gains,
                                self.backend.delay_samples)
         self._save_state()
-        self._write_learned_params('wiener', fit.theta, fit.phi)
-        self.backend.set_parameters(controller_parameters(self.learner.chosen_feedforward()))
+        chosen = self.learner.chosen_feedforward()
+        self._write_learned_params(chosen)
+        self.backend.set_parameters(controller_parameters(chosen))
         lin = self.learner.linear
         return {'applied': True, 'wiener': {**fit.as_dict(), 'grid': fit.grid},
                 'linear': lin.as_dict(),
@@ -253,7 +255,11 @@ class IlcLearnerNode(Node):
         with self._recorded('run_ilc_bf') as backend:
             result = self.learner.run_ilc_bf(backend, trials, mode, progress=progress)
         self._save_state()
-        self._write_learned_params(mode, result.theta, result.phi)
+        fit = self.learner.wiener if mode == 'wiener' else self.learner.linear
+        self._write_learned_params(FeedforwardSpec(
+            'wiener' if math.isfinite(result.phi) else 'linear', theta=tuple(result.theta),
+            phi=result.phi if math.isfinite(result.phi) else 1.0,
+            preview_samples=fit.preview_samples))
         ff = {'feedforward.mode': 'wiener' if mode == 'wiener' else 'linear',
               'feedforward.theta': [float(v) for v in result.theta]}
         if mode == 'wiener':
@@ -272,7 +278,9 @@ class IlcLearnerNode(Node):
             result = self.learner.run_ilc_bf(backend, trials, 'model', progress=progress,
                                              model=fit.spec.name)
         self._save_state()
-        self.backend.set_parameters(controller_parameters(model_spec(fit, result.theta)))
+        spec = model_spec(fit, result.theta)
+        self._write_learned_params(spec)
+        self.backend.set_parameters(controller_parameters(spec))
         return {'mode': 'model', 'model': fit.spec.name, 'task_id': self.backend.task_id,
                 'bases': list(fit.spec.bases), 'nonlinearity': result.nonlinearity,
                 'theta': [float(v) for v in result.theta], 'thetas': result.thetas,
@@ -284,13 +292,12 @@ class IlcLearnerNode(Node):
                         f'{self.get_name()}_{call}', self.values['recording.servo_streams'],
                         self.get_namespace())
 
-    def _write_learned_params(self, mode, theta, phi):
-        """Write learned_params.yaml (params-file form) next to the state file."""
+    def _write_learned_params(self, spec):
+        """Write learned_params.yaml (params-file form) of a spec next to the state file."""
         path = self.state_file.parent / FILE_NAME
         key = controller_key(self.get_namespace(), self.values['controller_name'])
         try:
-            write_learned_params(path, mode if math.isfinite(phi) else 'linear', theta, phi,
-                                 key)
+            write_spec_params(path, spec, key)
             self.get_logger().info(f'learned parameters written to {path} ({key})')
         except (OSError, ValueError) as err:
             self.last_error = f'cannot write {path}: {err}'
