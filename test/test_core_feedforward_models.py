@@ -255,7 +255,7 @@ def test_parameters_round_trip_and_validation():
 def synthetic(spec, h_true, theta_true, noise=0.0, seed=9):
     r = training_reference()
     x = feedforward_operator(theta_true, feedforward_basis(r, TS, spec.bases,
-                                                           spec.coulomb_velocity))
+                                                           spec.coulomb_velocity or 5e-3))
     f, clipped = h_true(x)
     assert clipped == 0
     if noise:
@@ -357,7 +357,8 @@ def test_model_fit_round_trip_and_feedforward():
     assert clipped == 0
     assert_allclose(f_back, f, rtol=1e-6, atol=1e-9)
     f2, _ = model_feedforward(r, TS, VAC, data['parameters']['theta'], 'algebraic',
-                              {'phi': data['parameters']['phi']})
+                              {'phi': data['parameters']['phi']},
+                              coulomb_velocity=data['fitted_coulomb_velocity'])
     assert np.array_equal(f2, f_back)
     # The paper's model through model_feedforward is the controller's Wiener feedforward.
     f3, c3 = model_feedforward(r, TS, VA, THETA, 'atanh', {'phi': 9.0})
@@ -373,7 +374,7 @@ def test_candidate_parsing():
     assert parse_candidate('paper') is CANDIDATES['paper']
     spec = parse_candidate('fast=velocity+acceleration+jerk:algebraic')
     assert spec == ModelSpec('fast', ('velocity', 'acceleration', 'jerk'), 'algebraic')
-    assert spec.n_parameters == 4 and CANDIDATES['coulomb_monotone'].n_parameters == 7
+    assert spec.n_parameters == 4 and CANDIDATES['coulomb_monotone'].n_parameters == 8
     assert parse_candidate('velocity+acceleration:identity').name == \
         'velocity+acceleration:identity'
     for bad in ('nothing', 'velocity+speed:atanh', 'velocity:tanh'):

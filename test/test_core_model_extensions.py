@@ -165,3 +165,22 @@ def test_learned_params_file_runs_any_chosen_model_and_the_papers_in_its_old_for
     _, values = read_learned_params(write_spec_params(
         tmp_path / 'c.yaml', replace(paper, preview_samples=2)))
     assert values['feedforward.preview_samples'] == 2 and len(values) == 4
+
+
+def test_fit_estimates_the_coulomb_smoothing_velocity():
+    """Noise-free f with friction smoothed over 1 mm/s: the fit finds v_s, not 5 mm/s."""
+    r = task_reference(TaskSpec(distances=(0.01, 0.01), accelerations=(40.0, 80.0)), TS)
+    bases = ('velocity', 'acceleration', 'coulomb')
+    theta = np.array([0.2, 0.06, 0.24])
+    f, _ = model_feedforward(r, TS, bases, theta, 'atanh', {'phi': 10.0},
+                             coulomb_velocity=1e-3)
+    fixed = fit_model(_sp(), f, r, ModelSpec('c5', bases, 'atanh'), grid_points=8)
+    fit = fit_model(_sp(), f, r, ModelSpec('c', bases, 'atanh', coulomb_velocity=0.0),
+                    grid_points=8)
+    assert abs(fit.coulomb_velocity / 1e-3 - 1) < 1e-3 and fixed.coulomb_velocity == 5e-3
+    assert_allclose(fit.theta, theta, rtol=1e-3)
+    assert fit.relative_cost < 1e-3 * fixed.relative_cost
+    assert fit.n_parameters == fixed.n_parameters + 1
+    back = ModelFit.from_dict('c', fit.as_dict())
+    assert back.coulomb_velocity == fit.coulomb_velocity
+    assert model_spec(fit).coulomb_velocity == fit.coulomb_velocity

@@ -29,7 +29,7 @@ from scipy.optimize import least_squares
 from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
                     operator_jacobian, RIPPLE_BASES, RIPPLE_PERIOD, validate_bases)
 from .nonlinearity import make_nonlinearity, Monotone, NONLINEARITIES
-from .ripple import search_period
+from .shape_search import search_scalar, SHAPE_RANGES
 from .wiener import _validate_fit_data, DOMAIN_MARGIN, gauss_newton
 
 __all__ = ['ModelSpec', 'CANDIDATES', 'DEFAULT_CANDIDATES', 'parse_candidate', 'ModelFit',
@@ -50,7 +50,8 @@ class ModelSpec:
     nonlinearity : str
         One of :data:`~wirebonder_ff.core.nonlinearity.NONLINEARITIES`.
     coulomb_velocity : float
-        Smoothing velocity of the ``coulomb`` basis [m/s].
+        Smoothing velocity of the ``coulomb`` basis [m/s]; 0: estimated from the
+        data by the fit (one more parameter).
     knots : int
         Number of knots of a ``monotone`` nonlinearity.
     ripple_period : float
@@ -74,8 +75,8 @@ class ModelSpec:
         if self.nonlinearity not in NONLINEARITIES:
             raise ValueError(f'model {self.name}: nonlinearity {self.nonlinearity!r} must be '
                              f'one of {", ".join(NONLINEARITIES)}')
-        if not (math.isfinite(self.coulomb_velocity) and self.coulomb_velocity > 0.0):
-            raise ValueError(f'model {self.name}: coulomb_velocity must be finite and > 0')
+        if not (math.isfinite(self.coulomb_velocity) and self.coulomb_velocity >= 0.0):
+            raise ValueError(f'model {self.name}: coulomb_velocity must be finite and >= 0')
         if not (isinstance(self.knots, int) and 1 <= self.knots <= 16):
             raise ValueError(f'model {self.name}: knots = {self.knots!r} must be in 1 .. 16')
         if not (math.isfinite(self.ripple_period) and self.ripple_period >= 0.0):
@@ -90,7 +91,8 @@ class ModelSpec:
     def n_parameters(self):
         """Count the fitted parameters (theta plus those of h)."""
         extra = {'identity': 0, 'atanh': 1, 'algebraic': 1, 'monotone': self.knots}
-        estimated = int(self.ripple and self.ripple_period == 0.0)
+        estimated = int(self.ripple and self.ripple_period == 0.0) + \
+            int('coulomb' in self.bases and self.coulomb_velocity == 0.0)
         return len(self.bases) + extra[self.nonlinearity] + estimated
 
     def as_dict(self):
@@ -107,21 +109,22 @@ class ModelSpec:
 
 _VA = DEFAULT_BASES
 _VAC = ('velocity', 'acceleration', 'coulomb')
+_EST = {'coulomb_velocity': 0.0}  # the named Coulomb models estimate the smoothing
 
 #: Named model classes that ``fit.candidates`` may list.
 CANDIDATES = {
     'paper': ModelSpec('paper', _VA, 'atanh'),
     'linear': ModelSpec('linear', _VA, 'identity'),
-    'coulomb': ModelSpec('coulomb', _VAC, 'atanh'),
+    'coulomb': ModelSpec('coulomb', _VAC, 'atanh', **_EST),
     'algebraic': ModelSpec('algebraic', _VA, 'algebraic'),
-    'coulomb_algebraic': ModelSpec('coulomb_algebraic', _VAC, 'algebraic'),
+    'coulomb_algebraic': ModelSpec('coulomb_algebraic', _VAC, 'algebraic', **_EST),
     'monotone': ModelSpec('monotone', _VA, 'monotone'),
-    'coulomb_monotone': ModelSpec('coulomb_monotone', _VAC, 'monotone'),
+    'coulomb_monotone': ModelSpec('coulomb_monotone', _VAC, 'monotone', **_EST),
     'monotone8': ModelSpec('monotone8', _VA, 'monotone', knots=8),
     'jerk': ModelSpec('jerk', _VA + ('jerk',), 'atanh'),
     'flex': ModelSpec('flex', _VA + ('jerk', 'snap'), 'atanh'),
     'ripple': ModelSpec('ripple', _VA + RIPPLE_BASES, 'atanh'),
-    'full': ModelSpec('full', _VAC + ('jerk', 'snap') + RIPPLE_BASES, 'algebraic'),
+    'full': ModelSpec('full', _VAC + ('jerk', 'snap') + RIPPLE_BASES, 'algebraic', **_EST),
 }
 
 #: The default ``fit.candidates``: the paper's model, the linear one it replaces, one model
@@ -244,6 +247,8 @@ class ModelFit:
     ripple_period : float
         Period of the ripple bases [m]: the spec's, or the one estimated from
         the data when the spec's is 0.
+    coulomb_velocity : float
+        Smoothing velocity of the ``coulomb`` basis [m/s], likewise.
 
     """
 
@@ -259,6 +264,7 @@ class ModelFit:
     grid: dict = field(default_factory=dict)
     preview_samples: int = 0
     ripple_period: float = RIPPLE_PERIOD
+    coulomb_velocity: float = COULOMB_VELOCITY
 
     @property
     def n_parameters(self):
@@ -272,7 +278,7 @@ class ModelFit:
     def feedforward(self, r, sample_time, margin=DOMAIN_MARGIN):
         """``(f, clipped)`` of this model for a reference; see :func:`model_feedforward`."""
         return model_feedforward(r, sample_time, self.spec.bases, self.theta,
-                                 self.nonlinearity, coulomb_velocity=self.spec.coulomb_velocity,
+                                 self.nonlinearity, coulomb_velocity=self.coulomb_velocity,
                                  margin=margin, ripple_period=self.ripple_period)
 
     def as_dict(self):
@@ -285,6 +291,8 @@ class ModelFit:
                     'preview_samples': int(self.preview_samples)})
         if self.spec.ripple:
             out['fitted_ripple_period'] = float(self.ripple_period)
+        if 'coulomb' in self.spec.bases:
+            out['fitted_coulomb_velocity'] = float(self.coulomb_velocity)
         if self.cv:
             out['cv'] = self.cv
         return out
@@ -306,7 +314,9 @@ class ModelFit:
                    std=dict(data.get('std', {})), clipped=int(data.get('clipped', 0)),
                    seconds=float(data.get('seconds', 0.0)), cv=dict(data.get('cv', {})),
                    preview_samples=int(data.get('preview_samples', 0)),
-                   ripple_period=float(data.get('fitted_ripple_period', RIPPLE_PERIOD)))
+                   ripple_period=float(data.get('fitted_ripple_period', RIPPLE_PERIOD)),
+                   coulomb_velocity=float(data.get('fitted_coulomb_velocity',
+                                                   spec.coulomb_velocity or COULOMB_VELOCITY)))
 
 
 class _ModelProblem:
@@ -417,43 +427,57 @@ def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.
         if weights.shape != r.shape or not np.all(np.isfinite(weights)) \
                 or np.any(weights < 0.0) or not np.any(weights):
             raise ValueError('weights must be finite, >= 0, not all zero, one per sample')
-    period, period_grid = spec.ripple_period, {}
-    if spec.ripple and period == 0.0:
-        # The model without ripple bases gives h and theta; the cost per period with h
-        # fixed gives the period; a second, local pass with the h fitted there refines it.
-        rigid = replace(spec, bases=tuple(b for b in spec.bases if b not in RIPPLE_BASES))
-        fit = _fit_at(sp, f_target, r, rigid, weights, grid_points, phi_range, margin)
+    estimated = [n for n, on in (('coulomb_velocity', 'coulomb' in spec.bases),
+                                 ('ripple_period', spec.ripple)) if on and not getattr(spec, n)]
+    shapes = {'coulomb_velocity': spec.coulomb_velocity or COULOMB_VELOCITY,
+              'ripple_period': spec.ripple_period or RIPPLE_PERIOD}
+    args = (sp, f_target, r, weights, grid_points, phi_range, margin)
+    grids = {}
+    if estimated:
+        # A first fit (without the ripple rows when their period is unknown) gives h and
+        # theta; each scale from the cost with h fixed; a second, local pass with the h
+        # and theta fitted at the first estimates refines them.
+        start = replace(spec, bases=tuple(b for b in spec.bases if b not in RIPPLE_BASES)) \
+            if 'ripple_period' in estimated else spec
+        fit = _fit_at(*args, start, **shapes)
         theta = np.zeros(len(spec.bases))
-        theta[[spec.bases.index(b) for b in rigid.bases]] = fit.theta
-        period, grid = search_period(_period_cost(sp, f_target, r, spec, weights, margin,
-                                                  theta, fit.nonlinearity), float(np.ptp(r)))
-        period_grid = {'ripple_period': grid['period'], 'ripple_cost': grid['cost']}
-        fit = _fit_at(sp, f_target, r, spec, weights, grid_points, phi_range, margin, period)
-        period, _ = search_period(_period_cost(sp, f_target, r, spec, weights, margin,
-                                               fit.theta, fit.nonlinearity), period,
-                                  (1.0 / 1.05, 1.05), 3)
-    fit = _fit_at(sp, f_target, r, spec, weights, grid_points, phi_range, margin,
-                  period or RIPPLE_PERIOD)
-    fit.grid.update(period_grid)
+        theta[[spec.bases.index(b) for b in start.bases]] = fit.theta
+        scale = {'ripple_period': float(np.ptp(r)),
+                 'coulomb_velocity': _peak_of(feedforward_basis(r, sp.sample_time,
+                                                                ('velocity',))[0])}
+        for local in (False, True):
+            for name in estimated:
+                cost = _shape_cost(sp, f_target, r, spec, weights, margin, theta,
+                                   fit.nonlinearity, shapes, name)
+                if local:
+                    shapes[name], _ = search_scalar(cost, shapes[name], (1 / 1.05, 1.05), 3,
+                                                    xatol=1e-9)
+                else:
+                    shapes[name], grid = search_scalar(cost, scale[name], SHAPE_RANGES[name])
+                    grids[name] = grid
+            fit = _fit_at(*args, spec, **shapes)
+            theta = fit.theta
+    else:
+        fit = _fit_at(*args, spec, **shapes)
+    fit.grid.update({f'{name}_search': grid for name, grid in grids.items()})
     fit.seconds = time.perf_counter() - t0
     return fit
 
 
-def _period_cost(sp, f_target, r, spec, weights, margin, theta, h):
-    """Return ``cost(period)``: Gauss-Newton on theta with h fixed, ripple rows at the period."""
-    def cost_at(period):
-        basis = feedforward_basis(r, sp.sample_time, spec.bases, spec.coulomb_velocity,
-                                  period)
+def _shape_cost(sp, f_target, r, spec, weights, margin, theta, h, shapes, name):
+    """Return ``cost(value)`` of one scale: Gauss-Newton on theta with h fixed."""
+    def cost_at(value):
+        basis = feedforward_basis(r, sp.sample_time, spec.bases,
+                                  **{**shapes, name: value})
         return _ModelProblem(sp, f_target, basis, margin, weights, spec.bases).theta_for_h(
             theta, h, iterations=8)[1]
     return cost_at
 
 
-def _fit_at(sp, f_target, r, spec, weights, grid_points, phi_range, margin,
-            ripple_period=RIPPLE_PERIOD):
-    """Fit one model class with its ripple period given."""
-    basis = feedforward_basis(r, sp.sample_time, spec.bases, spec.coulomb_velocity,
-                              ripple_period)
+def _fit_at(sp, f_target, r, weights, grid_points, phi_range, margin, spec,
+            coulomb_velocity=COULOMB_VELOCITY, ripple_period=RIPPLE_PERIOD):
+    """Fit one model class with its basis scales given."""
+    basis = feedforward_basis(r, sp.sample_time, spec.bases, coulomb_velocity, ripple_period)
     prob = _ModelProblem(sp, f_target, basis, margin, weights, spec.bases)
     nb = len(basis)
     # Linear start: exact least squares.
@@ -484,7 +508,8 @@ def _fit_at(sp, f_target, r, spec, weights, grid_points, phi_range, margin,
     energy = float(prob.target @ prob.target)
     return ModelFit(spec=spec, theta=np.asarray(theta, dtype=float), nonlinearity=h,
                     cost=cost_scaled / prob.scale ** 2, relative_cost=cost_scaled / energy,
-                    std=std, clipped=clipped, grid=grid, ripple_period=ripple_period)
+                    std=std, clipped=clipped, grid=grid, ripple_period=ripple_period,
+                    coulomb_velocity=coulomb_velocity)
 
 
 def _fit_mu_family(prob, name, f_target, theta_lin, best, grid_points, phi_range):

@@ -197,7 +197,7 @@ class FitSteps:
                             phi=math.inf if phi is None else phi,
                             w_relative=self.ilc_bf_w_relative, progress=progress,
                             bases=fit.spec.bases, nonlinearity=fit.nonlinearity,
-                            coulomb_velocity=fit.spec.coulomb_velocity,
+                            coulomb_velocity=fit.coulomb_velocity,
                             ripple_period=fit.ripple_period)
         self.ilc_bf[f'model:{fit.spec.name}'] = result
         return result

@@ -9,7 +9,7 @@ parameters (:data:`TIE_TOLERANCE`); see its docstring for why. The result is a
 :class:`ModelChoice`.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 import math
 
 import numpy as np
@@ -214,12 +214,16 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
     fits = {}
     for spec in specs:
         fit = fit_model(sp, f_target, r, spec, margin=margin)
+        # The folds refit theta and h with the basis scales estimated on all the data
+        # (the Coulomb smoothing, the ripple period): one search per model, not per fold.
+        fixed = replace(spec, coulomb_velocity=fit.coulomb_velocity,
+                        ripple_period=fit.ripple_period)
         held = []
         fold_theta = []
         for a, b in folds:
             w = np.ones(r.size)
             w[a:b] = 0.0
-            part = fit_model(sp, f_target, r, spec, weights=w, margin=margin)
+            part = fit_model(sp, f_target, r, fixed, weights=w, margin=margin)
             f, _ = part.feedforward(r, sp.sample_time, margin)
             res = (target - sp.apply(f))[a:b]
             held.append(float(res @ res))

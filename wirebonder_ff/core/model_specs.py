@@ -36,7 +36,7 @@ def model_spec(fit, theta=None):
     """
     theta = tuple(float(v) for v in (fit.theta if theta is None else theta))
     common = {'theta': theta, 'bases': fit.spec.bases,
-              'coulomb_velocity': fit.spec.coulomb_velocity,
+              'coulomb_velocity': fit.coulomb_velocity,
               'preview_samples': int(fit.preview_samples),
               'ripple_period': fit.ripple_period}
     params = fit.nonlinearity.parameters()
