@@ -130,6 +130,10 @@ def test_significance_is_the_jackknife_t_of_the_added_gains():
     assert out['significant'] == (1.05 / std >= out['t_critical'])
     small = significance([0.2, 0.06, 0.1], folds, ('velocity', 'acceleration', 'coulomb'))
     assert not small['significant']
+    pair = ('velocity', 'acceleration', 'ripple_sin', 'ripple_cos')  # one amplitude, phase
+    folds4 = np.column_stack([folds, 1e-3 * folds[:, 2]])
+    assert significance([0.2, 0.06, 1.05, 0.0], folds4, pair)['significant']
+    assert not significance([0.2, 0.06, 0.1, 0.0], folds4, pair)['significant']
 
 
 class _Fit:

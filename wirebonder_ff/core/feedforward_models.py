@@ -360,6 +360,19 @@ class _ModelProblem:
         return gauss_newton(lambda t: self.residual_and_jacobian(t, h, with_p=False)[:2],
                             theta, iterations, rtol)
 
+    def theta_and_h(self, theta, h, iterations=8, rtol=1e-12):
+        """Gauss-Newton on ``(theta, p)`` from a start, p clipped to h's bounds; the cost."""
+        nb = self.nb
+        lower, upper = h.bounds
+
+        def evaluate(q):
+            res, jac, _ = self.residual_and_jacobian(
+                q[:nb], h.with_vector(np.clip(q[nb:], lower, upper)))
+            return res, jac
+
+        q, cost = gauss_newton(evaluate, np.concatenate([theta, h.vector]), iterations, rtol)
+        return q[:nb], h.with_vector(np.clip(q[nb:], lower, upper)), cost
+
     def refine(self, theta, h, lower, upper):
         """Trust-region least squares on ``(theta, p)`` from a start."""
         nb = self.nb
@@ -434,9 +447,10 @@ def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.
     args = (sp, f_target, r, weights, grid_points, phi_range, margin)
     grids = {}
     if estimated:
-        # A first fit (without the ripple rows when their period is unknown) gives h and
-        # theta; each scale from the cost with h fixed; a second, local pass with the h
-        # and theta fitted at the first estimates refines them.
+        # A first fit (without the ripple rows when their period is unknown) gives the
+        # start of theta and h; each scale from the cost after Gauss-Newton on both (with
+        # h fixed a 0.7 % error of phi hides the period); a second, local pass from the
+        # fit at the first estimates refines them.
         start = replace(spec, bases=tuple(b for b in spec.bases if b not in RIPPLE_BASES)) \
             if 'ripple_period' in estimated else spec
         fit = _fit_at(*args, start, **shapes)
@@ -465,12 +479,12 @@ def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.
 
 
 def _shape_cost(sp, f_target, r, spec, weights, margin, theta, h, shapes, name):
-    """Return ``cost(value)`` of one scale: Gauss-Newton on theta with h fixed."""
+    """Return ``cost(value)`` of one scale: Gauss-Newton on theta and h's parameters."""
     def cost_at(value):
         basis = feedforward_basis(r, sp.sample_time, spec.bases,
                                   **{**shapes, name: value})
-        return _ModelProblem(sp, f_target, basis, margin, weights, spec.bases).theta_for_h(
-            theta, h, iterations=8)[1]
+        return _ModelProblem(sp, f_target, basis, margin, weights, spec.bases).theta_and_h(
+            theta, h)[2]
     return cost_at
 
 

@@ -15,7 +15,7 @@ import math
 import numpy as np
 from scipy.stats import t as student_t
 
-from .bases import DEFAULT_BASES, feedforward_basis
+from .bases import DEFAULT_BASES, feedforward_basis, RIPPLE_BASES
 from .feedforward_models import _peak_of, DEFAULT_CANDIDATES, fit_model, parse_candidate
 from .wiener import _validate_fit_data, DOMAIN_MARGIN
 
@@ -288,7 +288,8 @@ def significance(theta, fold_theta, bases, level=SIGNIFICANCE):
     dict
         ``theta_t`` (one t per basis, None for velocity and acceleration),
         ``t_critical`` and ``significant`` (every added basis's ``t >=
-        t_critical``; True without added bases).
+        t_critical``, the ripple pair's larger one, the pair being one amplitude
+        and phase; True without added bases).
 
     """
     fold_theta = np.asarray(fold_theta, dtype=float)
@@ -301,5 +302,11 @@ def significance(theta, fold_theta, bases, level=SIGNIFICANCE):
             tvals.append(None)
         else:
             tvals.append(float(abs(value) / s) if s > 0.0 else math.inf)
+    # The ripple pair is one amplitude and phase: it is significant when one of them is.
+    groups = [[t] for name, t in zip(bases, tvals) if t is not None and
+              name not in RIPPLE_BASES]
+    pair = [t for name, t in zip(bases, tvals) if name in RIPPLE_BASES]
+    if pair:
+        groups.append(pair)
     return {'theta_t': tvals, 't_critical': critical,
-            'significant': all(t >= critical for t in tvals if t is not None)}
+            'significant': all(max(g) >= critical for g in groups)}
