@@ -76,8 +76,8 @@ def test_invalid_parameters_are_refused_and_nothing_changes(tmp_path):
                  'task.distances'),
                 ('controller', parameter_msg('task.accelerations', [50.0, 0.0]),
                  'task.accelerations'),
-                ('controller', parameter_msg('feedforward.theta', [0.1] * 6),
-                 'feedforward.theta'),  # more than the 5 bases there are
+                ('controller', parameter_msg('feedforward.theta', [0.1] * 8),
+                 'feedforward.theta'),  # more than the 7 bases there are
                 ('controller', parameter_msg('feedforward.bases', ['velocity', 'mass']),
                  'feedforward.bases'),
                 ('controller', parameter_msg('feedforward.bases', ['velocity', 'velocity']),

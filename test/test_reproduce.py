@@ -7,6 +7,7 @@ import math
 
 import pytest
 
+from wirebonder_ff.core.feedforward_models import DEFAULT_CANDIDATES
 from wirebonder_ff.figures import FIGURES
 from wirebonder_ff.reproduce import main
 
@@ -147,8 +148,7 @@ def test_bad_arguments(tmp_path, capsys):
 def test_models_and_best_model(run):
     results = run[2]
     models, best = results['models'], results['best_model']
-    assert list(models) == ['paper', 'linear', 'coulomb', 'algebraic', 'coulomb_algebraic',
-                            'coulomb_monotone']  # fit.candidates at its default
+    assert list(models) == [c.name for c in DEFAULT_CANDIDATES]  # fit.candidates default
     assert best in models
     for name, m in models.items():
         assert len(m['parameters']['theta']) == len(m['bases']), name
