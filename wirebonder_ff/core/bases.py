@@ -28,8 +28,9 @@ import math
 
 import numpy as np
 
-__all__ = ['BASES', 'DEFAULT_BASES', 'COULOMB_VELOCITY', 'feedforward_basis', 'validate_bases',
-           'feedforward_operator']
+__all__ = ['BASES', 'DEFAULT_BASES', 'COULOMB_VELOCITY', 'RIPPLE_BASES', 'RIPPLE_PERIOD',
+           'RIPPLE_FLOOR', 'feedforward_basis', 'validate_bases', 'feedforward_operator',
+           'operator_jacobian']
 
 
 _ACCEL_TAPS = np.array([-1.0, 7.0, -6.0, -6.0, 7.0, -1.0]) / 8.0  # r_k+3 ... r_k-2
@@ -47,7 +48,16 @@ _STENCILS = {'acceleration': (_ACCEL_TAPS, 3, 2), 'jerk': (_JERK_TAPS, 3, 3),
 
 
 #: Basis names of :func:`feedforward_basis`.
-BASES = ('velocity', 'acceleration', 'coulomb', 'jerk', 'snap')
+BASES = ('velocity', 'acceleration', 'coulomb', 'jerk', 'snap', 'ripple_sin', 'ripple_cos')
+
+#: The force-ripple bases: sin / cos of 2 pi r / ripple_period, dividing the others.
+RIPPLE_BASES = ('ripple_sin', 'ripple_cos')
+
+#: Smallest ``1 + c . w`` of the ripple modulation (guards the division).
+RIPPLE_FLOOR = 0.5
+
+#: Default period of the ripple bases [m].
+RIPPLE_PERIOD = 0.02
 
 
 #: The paper's basis (eq. 12).
@@ -59,7 +69,7 @@ COULOMB_VELOCITY = 5e-3
 
 
 def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
-                      coulomb_velocity=COULOMB_VELOCITY):
+                      coulomb_velocity=COULOMB_VELOCITY, ripple_period=RIPPLE_PERIOD):
     """
     Basis signals ``Psi(r)`` of the feedforward operator, one row per basis.
 
@@ -75,7 +85,13 @@ def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
     - ``jerk``: ``(-1, 11, -28, 28, -11, 1) / (6 Ts^3)`` on ``r_k+3 .. r_k-2``;
     - ``snap``: ``(-1, 8, -18, 11, 11, -18, 8, -1) / (6 Ts^4)`` on ``r_k+4 .. r_k-3``;
     - ``coulomb``: ``tanh(v_k / coulomb_velocity)``, the smoothed sign of the
-      velocity row (dimensionless, so its theta is a current [A]).
+      velocity row (dimensionless, so its theta is a current [A]);
+    - ``ripple_sin``, ``ripple_cos``: ``w = sin`` / ``cos(2 pi rbar_k /
+      ripple_period)``, ``rbar_k = (r_k + r_k+1) / 2`` the position at the
+      middle of the hold interval. They do not add: their gains c divide the
+      other rows, ``x = (sum theta_i Psi_i) / (1 + c . w)``
+      (:func:`feedforward_operator`), the exact inverse of a motor constant
+      ``Kf (1 + a sin(2 pi p / P + phase))``.
 
     Parameters
     ----------
@@ -88,12 +104,14 @@ def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
         (and of theta). The default is the paper's ``[velocity, acceleration]``.
     coulomb_velocity : float
         Smoothing velocity v_s [m/s] of the ``coulomb`` row, > 0.
+    ripple_period : float
+        Period of the ripple rows [m], > 0.
 
     Returns
     -------
     numpy.ndarray
         Shape ``(len(bases), N)``: velocity [m/s], acceleration [m/s^2], jerk
-        [m/s^3], snap [m/s^4], coulomb [-].
+        [m/s^3], snap [m/s^4], coulomb [-], ripple rows [-].
 
     """
     r = np.asarray(r, dtype=float)
@@ -102,6 +120,9 @@ def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
     bases = validate_bases(bases)
     if 'coulomb' in bases and not (math.isfinite(coulomb_velocity) and coulomb_velocity > 0.0):
         raise ValueError(f'coulomb_velocity = {coulomb_velocity!r} must be finite and > 0')
+    ripple = any(b in RIPPLE_BASES for b in bases)
+    if ripple and not (math.isfinite(ripple_period) and ripple_period > 0.0):
+        raise ValueError(f'ripple_period = {ripple_period!r} must be finite and > 0')
     n = r.size
     ext = np.concatenate([np.full(3, r[0]), r, np.full(4, r[-1])])  # ext[i+3] = r_i
     basis = np.empty((len(bases), n))
@@ -109,13 +130,21 @@ def feedforward_basis(r, sample_time, bases=DEFAULT_BASES,
         if name in ('velocity', 'coulomb'):
             vel = (ext[4:n + 4] - ext[3:n + 3]) / sample_time
             basis[row] = vel if name == 'velocity' else np.tanh(vel / coulomb_velocity)
-            continue
-        taps, lead, order = _STENCILS[name]
-        acc = np.zeros(n)
-        for j, tap in enumerate(taps):  # tap j multiplies r_(k + lead - j)
-            acc += tap * ext[3 + lead - j:3 + lead - j + n]
-        basis[row] = acc / sample_time ** order
+        elif name in RIPPLE_BASES:
+            angle = np.pi * (ext[3:n + 3] + ext[4:n + 4]) / ripple_period  # 2 pi rbar / P
+            basis[row] = np.sin(angle) if name == 'ripple_sin' else np.cos(angle)
+        else:
+            basis[row] = _stencil(ext, n, name, sample_time)
     return basis
+
+
+def _stencil(ext, n, name, sample_time):
+    """Apply the finite-difference stencil of ``name`` to the extended reference."""
+    taps, lead, order = _STENCILS[name]
+    acc = np.zeros(n)
+    for j, tap in enumerate(taps):  # tap j multiplies r_(k + lead - j)
+        acc += tap * ext[3 + lead - j:3 + lead - j + n]
+    return acc / sample_time ** order
 
 
 def validate_bases(bases):
@@ -151,9 +180,13 @@ def validate_bases(bases):
     return bases
 
 
-def feedforward_operator(theta, basis):
+def feedforward_operator(theta, basis, bases=None):
     """
     ``F(theta) r = theta1 v + theta2 a`` (eq. 12), or ``Psi(r) theta`` for any basis [A].
+
+    With ripple rows (``bases`` naming them) the result is
+    ``(sum of the other rows' theta_i Psi_i) / (1 + c . w)``, c the ripple rows'
+    gains and w their rows (:func:`operator_jacobian` has the derivatives).
 
     Parameters
     ----------
@@ -162,6 +195,8 @@ def feedforward_operator(theta, basis):
         acceleration [A s^2/m] gains.
     basis : numpy.ndarray
         ``feedforward_basis(r, Ts, bases)``, shape ``(len(theta), N)``.
+    bases : sequence of str, optional
+        The rows' names; needed only when some are ripple rows.
 
     Returns
     -------
@@ -169,6 +204,8 @@ def feedforward_operator(theta, basis):
         Shape ``(N,)``.
 
     """
+    if bases is not None and any(b in RIPPLE_BASES for b in bases):
+        return operator_jacobian(theta, basis, bases)[0]
     theta = np.asarray(theta, dtype=float)
     if theta.shape != (len(basis),):
         raise ValueError(f'theta has {theta.size} values, the basis {len(basis)} rows')
@@ -176,3 +213,41 @@ def feedforward_operator(theta, basis):
     for i in range(2, theta.size):
         out = out + theta[i] * basis[i]
     return out
+
+
+def operator_jacobian(theta, basis, bases):
+    """
+    Return the feedforward operator and its derivatives with respect to theta.
+
+    Parameters
+    ----------
+    theta : array_like
+        One gain per row.
+    basis : numpy.ndarray
+        ``feedforward_basis(r, Ts, bases)``, shape ``(len(theta), N)``.
+    bases : sequence of str
+        The rows' names.
+
+    Returns
+    -------
+    x : numpy.ndarray
+        ``(sum_i theta_i Psi_i) / (1 + c . w)`` over the non-ripple rows i and
+        the ripple rows (gains c, rows w), shape ``(N,)``; ``1 + c . w`` is
+        kept >= :data:`RIPPLE_FLOOR`.
+    jacobian : numpy.ndarray
+        ``dx / dtheta``, shape ``(len(theta), N)``: ``Psi_i / (1 + c . w)``
+        for a non-ripple row, ``-x w_j / (1 + c . w)`` for a ripple row.
+
+    """
+    theta = np.asarray(theta, dtype=float)
+    if theta.shape != (len(basis),) or len(bases) != len(basis):
+        raise ValueError(f'theta has {theta.size} values, the basis {len(basis)} rows')
+    ripple = np.array([b in RIPPLE_BASES for b in bases])
+    num = theta[~ripple] @ basis[~ripple]
+    den = np.maximum(1.0 + theta[ripple] @ basis[ripple], RIPPLE_FLOOR) if ripple.any() \
+        else np.ones_like(num)
+    x = num / den
+    jac = np.empty_like(basis)
+    jac[~ripple] = basis[~ripple] / den
+    jac[ripple] = -basis[ripple] * (x / den)
+    return x, jac

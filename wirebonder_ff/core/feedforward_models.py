@@ -19,7 +19,7 @@ is by K-fold cross-validation over the moves of the training task, with a tie
 rule for the number of parameters; see its docstring for why.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import math
 import time
 
@@ -27,8 +27,9 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
-                    validate_bases)
+                    operator_jacobian, RIPPLE_BASES, RIPPLE_PERIOD, validate_bases)
 from .nonlinearity import make_nonlinearity, Monotone, NONLINEARITIES
+from .shape_search import search_scalar, SHAPE_RANGES
 from .wiener import _validate_fit_data, DOMAIN_MARGIN, gauss_newton
 
 __all__ = ['ModelSpec', 'CANDIDATES', 'DEFAULT_CANDIDATES', 'parse_candidate', 'ModelFit',
@@ -49,9 +50,13 @@ class ModelSpec:
     nonlinearity : str
         One of :data:`~wirebonder_ff.core.nonlinearity.NONLINEARITIES`.
     coulomb_velocity : float
-        Smoothing velocity of the ``coulomb`` basis [m/s].
+        Smoothing velocity of the ``coulomb`` basis [m/s]; 0: estimated from the
+        data by the fit (one more parameter).
     knots : int
         Number of knots of a ``monotone`` nonlinearity.
+    ripple_period : float
+        Period of the ``ripple_sin`` / ``ripple_cos`` bases [m]; 0: estimated
+        from the data by the fit (one more parameter).
 
     """
 
@@ -60,6 +65,7 @@ class ModelSpec:
     nonlinearity: str = 'atanh'
     coulomb_velocity: float = COULOMB_VELOCITY
     knots: int = 4
+    ripple_period: float = 0.0
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
@@ -69,16 +75,25 @@ class ModelSpec:
         if self.nonlinearity not in NONLINEARITIES:
             raise ValueError(f'model {self.name}: nonlinearity {self.nonlinearity!r} must be '
                              f'one of {", ".join(NONLINEARITIES)}')
-        if not (math.isfinite(self.coulomb_velocity) and self.coulomb_velocity > 0.0):
-            raise ValueError(f'model {self.name}: coulomb_velocity must be finite and > 0')
+        if not (math.isfinite(self.coulomb_velocity) and self.coulomb_velocity >= 0.0):
+            raise ValueError(f'model {self.name}: coulomb_velocity must be finite and >= 0')
         if not (isinstance(self.knots, int) and 1 <= self.knots <= 16):
             raise ValueError(f'model {self.name}: knots = {self.knots!r} must be in 1 .. 16')
+        if not (math.isfinite(self.ripple_period) and self.ripple_period >= 0.0):
+            raise ValueError(f'model {self.name}: ripple_period must be finite and >= 0')
+
+    @property
+    def ripple(self):
+        """Whether the model has a ripple basis."""
+        return any(b in RIPPLE_BASES for b in self.bases)
 
     @property
     def n_parameters(self):
         """Count the fitted parameters (theta plus those of h)."""
         extra = {'identity': 0, 'atanh': 1, 'algebraic': 1, 'monotone': self.knots}
-        return len(self.bases) + extra[self.nonlinearity]
+        estimated = int(self.ripple and self.ripple_period == 0.0) + \
+            int('coulomb' in self.bases and self.coulomb_velocity == 0.0)
+        return len(self.bases) + extra[self.nonlinearity] + estimated
 
     def as_dict(self):
         """Plain-Python form."""
@@ -87,32 +102,42 @@ class ModelSpec:
             out['coulomb_velocity'] = float(self.coulomb_velocity)
         if self.nonlinearity == 'monotone':
             out['knots'] = int(self.knots)
+        if self.ripple:
+            out['ripple_period'] = float(self.ripple_period)
         return out
 
 
 _VA = DEFAULT_BASES
 _VAC = ('velocity', 'acceleration', 'coulomb')
+_EST = {'coulomb_velocity': 0.0}  # the named Coulomb models estimate the smoothing
 
 #: Named model classes that ``fit.candidates`` may list.
 CANDIDATES = {
     'paper': ModelSpec('paper', _VA, 'atanh'),
     'linear': ModelSpec('linear', _VA, 'identity'),
-    'coulomb': ModelSpec('coulomb', _VAC, 'atanh'),
+    'coulomb': ModelSpec('coulomb', _VAC, 'atanh', **_EST),
     'algebraic': ModelSpec('algebraic', _VA, 'algebraic'),
-    'coulomb_algebraic': ModelSpec('coulomb_algebraic', _VAC, 'algebraic'),
+    'coulomb_algebraic': ModelSpec('coulomb_algebraic', _VAC, 'algebraic', **_EST),
     'monotone': ModelSpec('monotone', _VA, 'monotone'),
-    'coulomb_monotone': ModelSpec('coulomb_monotone', _VAC, 'monotone'),
+    'coulomb_monotone': ModelSpec('coulomb_monotone', _VAC, 'monotone', **_EST),
+    'monotone8': ModelSpec('monotone8', _VA, 'monotone', knots=8),
     'jerk': ModelSpec('jerk', _VA + ('jerk',), 'atanh'),
+    'flex': ModelSpec('flex', _VA + ('jerk', 'snap'), 'atanh'),
+    'ripple': ModelSpec('ripple', _VA + RIPPLE_BASES, 'atanh'),
+    'full': ModelSpec('full', _VAC + ('jerk', 'snap') + RIPPLE_BASES, 'algebraic', **_EST),
 }
 
 #: The default ``fit.candidates``: the paper's model, the linear one it replaces, one model
-#: per deviation of the plant from it (Coulomb friction; a saturation that is not a tanh),
-#: both at once, and the learned monotone inverse for a saturation of no known shape. Jerk
-#: and snap (current-loop lag, delay, flexible mode) are not in the default: on the rigid
-#: stage they only fit noise.
+#: per deviation of the plant from it (Coulomb friction; a saturation that is not a tanh;
+#: a current-loop lag: jerk; a flexible mode: jerk and snap, the rigid-plus-mode inverse
+#: ``m (a + 2 zeta / w j + snap / w^2)``; a force ripple: the rigid rows divided by
+#: ``1 + c . (sin, cos)(2 pi r / P)``, P estimated from the data), all at once, and the
+#: learned monotone inverse (4 knots with Coulomb friction, 8 without) for a saturation of
+#: no known shape. On the rigid stage jerk and snap only fit f_NOILC's own small
+#: systematic errors: the choice rule (significance, noise tie) keeps them out.
 DEFAULT_CANDIDATES = tuple(CANDIDATES[k] for k in
                            ('paper', 'linear', 'coulomb', 'algebraic', 'coulomb_algebraic',
-                            'coulomb_monotone'))
+                            'coulomb_monotone', 'monotone8', 'jerk', 'flex', 'ripple', 'full'))
 
 
 def parse_candidate(text):
@@ -143,7 +168,8 @@ def parse_candidate(text):
 
 
 def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
-                      coulomb_velocity=COULOMB_VELOCITY, margin=DOMAIN_MARGIN):
+                      coulomb_velocity=COULOMB_VELOCITY, margin=DOMAIN_MARGIN,
+                      ripple_period=RIPPLE_PERIOD):
     """
     Compute the feedforward of a model for one reference, as the controller does.
 
@@ -166,6 +192,8 @@ def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
         Smoothing velocity of the ``coulomb`` basis [m/s].
     margin : float
         Domain guard margin.
+    ripple_period : float
+        Period of the ripple bases [m].
 
     Returns
     -------
@@ -177,12 +205,12 @@ def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
     """
     h = nonlinearity if not isinstance(nonlinearity, str) else \
         make_nonlinearity(nonlinearity, params)
-    basis = feedforward_basis(r, sample_time, bases, coulomb_velocity)
+    basis = feedforward_basis(r, sample_time, bases, coulomb_velocity, ripple_period)
     theta = np.asarray(theta, dtype=float)
     if theta.shape != (len(basis),) or not np.all(np.isfinite(theta)):
         raise ValueError(f'feedforward.theta = {theta.tolist()} must be {len(basis)} finite '
                          f'values, one per basis {list(bases)}')
-    return h(feedforward_operator(theta, basis), margin)
+    return h(feedforward_operator(theta, basis, bases), margin)
 
 
 @dataclass
@@ -213,6 +241,14 @@ class ModelFit:
         Cross-validation, filled by :func:`~wirebonder_ff.core.model_choice.choose_model`.
     grid : dict
         The phi search (``phi``, ``cost``) of atanh and algebraic fits.
+    preview_samples : int
+        Preview of the reference beyond the loop delay it was fitted with (the
+        identified drive delay; ``feedforward.preview_samples``) [samples].
+    ripple_period : float
+        Period of the ripple bases [m]: the spec's, or the one estimated from
+        the data when the spec's is 0.
+    coulomb_velocity : float
+        Smoothing velocity of the ``coulomb`` basis [m/s], likewise.
 
     """
 
@@ -226,6 +262,9 @@ class ModelFit:
     seconds: float = 0.0
     cv: dict = field(default_factory=dict)
     grid: dict = field(default_factory=dict)
+    preview_samples: int = 0
+    ripple_period: float = RIPPLE_PERIOD
+    coulomb_velocity: float = COULOMB_VELOCITY
 
     @property
     def n_parameters(self):
@@ -239,8 +278,8 @@ class ModelFit:
     def feedforward(self, r, sample_time, margin=DOMAIN_MARGIN):
         """``(f, clipped)`` of this model for a reference; see :func:`model_feedforward`."""
         return model_feedforward(r, sample_time, self.spec.bases, self.theta,
-                                 self.nonlinearity, coulomb_velocity=self.spec.coulomb_velocity,
-                                 margin=margin)
+                                 self.nonlinearity, coulomb_velocity=self.coulomb_velocity,
+                                 margin=margin, ripple_period=self.ripple_period)
 
     def as_dict(self):
         """results.json ``models`` entry."""
@@ -248,7 +287,12 @@ class ModelFit:
         out.update({'parameters': self.parameters(), 'n_parameters': self.n_parameters,
                     'cost': float(self.cost), 'relative_cost': float(self.relative_cost),
                     'std': self.std, 'clipped': int(self.clipped),
-                    'seconds': float(self.seconds)})
+                    'seconds': float(self.seconds),
+                    'preview_samples': int(self.preview_samples)})
+        if self.spec.ripple:
+            out['fitted_ripple_period'] = float(self.ripple_period)
+        if 'coulomb' in self.spec.bases:
+            out['fitted_coulomb_velocity'] = float(self.coulomb_velocity)
         if self.cv:
             out['cv'] = self.cv
         return out
@@ -258,7 +302,7 @@ class ModelFit:
         """Rebuild from :meth:`as_dict` output."""
         spec = ModelSpec(name, tuple(data['bases']), data['nonlinearity'],
                          float(data.get('coulomb_velocity', COULOMB_VELOCITY)),
-                         int(data.get('knots', 4)))
+                         int(data.get('knots', 4)), float(data.get('ripple_period', 0.0)))
         params = dict(data['parameters'])
         theta = np.asarray(params.pop('theta'), dtype=float)
         if theta.shape != (len(spec.bases),):
@@ -268,13 +312,17 @@ class ModelFit:
                    nonlinearity=make_nonlinearity(spec.nonlinearity, params),
                    cost=float(data['cost']), relative_cost=float(data['relative_cost']),
                    std=dict(data.get('std', {})), clipped=int(data.get('clipped', 0)),
-                   seconds=float(data.get('seconds', 0.0)), cv=dict(data.get('cv', {})))
+                   seconds=float(data.get('seconds', 0.0)), cv=dict(data.get('cv', {})),
+                   preview_samples=int(data.get('preview_samples', 0)),
+                   ripple_period=float(data.get('fitted_ripple_period', RIPPLE_PERIOD)),
+                   coulomb_velocity=float(data.get('fitted_coulomb_velocity',
+                                                   spec.coulomb_velocity or COULOMB_VELOCITY)))
 
 
 class _ModelProblem:
     """Scaled, weighted residuals ``w SP_hat (f - h(Psi theta)) / sigma`` and Jacobian."""
 
-    def __init__(self, sp, f_target, basis, margin, weights):
+    def __init__(self, sp, f_target, basis, margin, weights, bases=None):
         self.sp = sp
         self.scale = 1.0 / sp.gain_scale
         self.w = weights
@@ -284,15 +332,20 @@ class _ModelProblem:
         self.basis = basis
         self.margin = margin
         self.nb = len(basis)
+        self.bases = bases if bases is not None and any(b in RIPPLE_BASES for b in bases) \
+            else None  # only a ripple model needs the names (its operator is not linear)
 
     def residual_and_jacobian(self, theta, h, with_p=True):
-        x = feedforward_operator(theta, self.basis)
+        if self.bases is None:
+            x, dx = feedforward_operator(theta, self.basis), self.basis
+        else:
+            x, dx = operator_jacobian(theta, self.basis, self.bases)
         hx, dh_dx, dh_dp, clipped = h.derivatives(x, self.margin)
         n_p = dh_dp.shape[0] if with_p else 0
         stacked = np.empty((1 + self.nb + n_p, x.size))
         stacked[0] = hx
         for i in range(self.nb):
-            np.multiply(dh_dx, self.basis[i], out=stacked[1 + i])
+            np.multiply(dh_dx, dx[i], out=stacked[1 + i])
         if n_p:
             stacked[1 + self.nb:] = dh_dp
         filtered = self.sp.apply(stacked)
@@ -306,6 +359,19 @@ class _ModelProblem:
         """Gauss-Newton on theta with h fixed (:func:`~wirebonder_ff.core.wiener.gauss_newton`)."""
         return gauss_newton(lambda t: self.residual_and_jacobian(t, h, with_p=False)[:2],
                             theta, iterations, rtol)
+
+    def theta_and_h(self, theta, h, iterations=8, rtol=1e-12):
+        """Gauss-Newton on ``(theta, p)`` from a start, p clipped to h's bounds; the cost."""
+        nb = self.nb
+        lower, upper = h.bounds
+
+        def evaluate(q):
+            res, jac, _ = self.residual_and_jacobian(
+                q[:nb], h.with_vector(np.clip(q[nb:], lower, upper)))
+            return res, jac
+
+        q, cost = gauss_newton(evaluate, np.concatenate([theta, h.vector]), iterations, rtol)
+        return q[:nb], h.with_vector(np.clip(q[nb:], lower, upper)), cost
 
     def refine(self, theta, h, lower, upper):
         """Trust-region least squares on ``(theta, p)`` from a start."""
@@ -374,8 +440,59 @@ def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.
         if weights.shape != r.shape or not np.all(np.isfinite(weights)) \
                 or np.any(weights < 0.0) or not np.any(weights):
             raise ValueError('weights must be finite, >= 0, not all zero, one per sample')
-    basis = feedforward_basis(r, sp.sample_time, spec.bases, spec.coulomb_velocity)
-    prob = _ModelProblem(sp, f_target, basis, margin, weights)
+    estimated = [n for n, on in (('coulomb_velocity', 'coulomb' in spec.bases),
+                                 ('ripple_period', spec.ripple)) if on and not getattr(spec, n)]
+    shapes = {'coulomb_velocity': spec.coulomb_velocity or COULOMB_VELOCITY,
+              'ripple_period': spec.ripple_period or RIPPLE_PERIOD}
+    args = (sp, f_target, r, weights, grid_points, phi_range, margin)
+    grids = {}
+    if estimated:
+        # A first fit (without the ripple rows when their period is unknown) gives the
+        # start of theta and h; each scale from the cost after Gauss-Newton on both (with
+        # h fixed a 0.7 % error of phi hides the period); a second, local pass from the
+        # fit at the first estimates refines them.
+        start = replace(spec, bases=tuple(b for b in spec.bases if b not in RIPPLE_BASES)) \
+            if 'ripple_period' in estimated else spec
+        fit = _fit_at(*args, start, **shapes)
+        theta = np.zeros(len(spec.bases))
+        theta[[spec.bases.index(b) for b in start.bases]] = fit.theta
+        scale = {'ripple_period': float(np.ptp(r)),
+                 'coulomb_velocity': _peak_of(feedforward_basis(r, sp.sample_time,
+                                                                ('velocity',))[0])}
+        for local in (False, True):
+            for name in estimated:
+                cost = _shape_cost(sp, f_target, r, spec, weights, margin, theta,
+                                   fit.nonlinearity, shapes, name)
+                if local:
+                    shapes[name], _ = search_scalar(cost, shapes[name], (1 / 1.05, 1.05), 3,
+                                                    xatol=1e-9)
+                else:
+                    shapes[name], grid = search_scalar(cost, scale[name], SHAPE_RANGES[name])
+                    grids[name] = grid
+            fit = _fit_at(*args, spec, **shapes)
+            theta = fit.theta
+    else:
+        fit = _fit_at(*args, spec, **shapes)
+    fit.grid.update({f'{name}_search': grid for name, grid in grids.items()})
+    fit.seconds = time.perf_counter() - t0
+    return fit
+
+
+def _shape_cost(sp, f_target, r, spec, weights, margin, theta, h, shapes, name):
+    """Return ``cost(value)`` of one scale: Gauss-Newton on theta and h's parameters."""
+    def cost_at(value):
+        basis = feedforward_basis(r, sp.sample_time, spec.bases,
+                                  **{**shapes, name: value})
+        return _ModelProblem(sp, f_target, basis, margin, weights, spec.bases).theta_and_h(
+            theta, h)[2]
+    return cost_at
+
+
+def _fit_at(sp, f_target, r, weights, grid_points, phi_range, margin, spec,
+            coulomb_velocity=COULOMB_VELOCITY, ripple_period=RIPPLE_PERIOD):
+    """Fit one model class with its basis scales given."""
+    basis = feedforward_basis(r, sp.sample_time, spec.bases, coulomb_velocity, ripple_period)
+    prob = _ModelProblem(sp, f_target, basis, margin, weights, spec.bases)
     nb = len(basis)
     # Linear start: exact least squares.
     _, jac_lin, _ = prob.residual_and_jacobian(np.zeros(nb), make_nonlinearity('identity'))
@@ -403,11 +520,10 @@ def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.
     except np.linalg.LinAlgError:
         pass
     energy = float(prob.target @ prob.target)
-    fit = ModelFit(spec=spec, theta=np.asarray(theta, dtype=float), nonlinearity=h,
-                   cost=cost_scaled / prob.scale ** 2, relative_cost=cost_scaled / energy,
-                   std=std, clipped=clipped, seconds=time.perf_counter() - t0)
-    fit.grid = grid
-    return fit
+    return ModelFit(spec=spec, theta=np.asarray(theta, dtype=float), nonlinearity=h,
+                    cost=cost_scaled / prob.scale ** 2, relative_cost=cost_scaled / energy,
+                    std=std, clipped=clipped, grid=grid, ripple_period=ripple_period,
+                    coulomb_velocity=coulomb_velocity)
 
 
 def _fit_mu_family(prob, name, f_target, theta_lin, best, grid_points, phi_range):
@@ -447,7 +563,7 @@ def _fit_monotone(prob, spec, f_target, r, weights, theta_lin, best, grid_points
                                           grid_points, phi_range)
         starts.append((theta, h.mu, name))
     # Knots span the data: the largest |x| of the best start (the saturating fits shrink x).
-    peaks = [_peak_of(feedforward_operator(th, prob.basis)) for th, _, _ in starts]
+    peaks = [_peak_of(feedforward_operator(th, prob.basis, prob.bases)) for th, _, _ in starts]
     peak = max(min(peaks), 1e-12)
     template = Monotone.spanning(peak * 1.02, spec.knots)
     lower_q, upper_q = template.bounds
