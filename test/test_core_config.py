@@ -108,8 +108,8 @@ def test_out_of_choices_names_the_choices():
 
 
 def test_list_length_is_checked():
-    msg = message_of(params('controller', **{'feedforward.theta': [1.0] * 6}))
-    assert 'controller.feedforward.theta' in msg and '1 .. 5' in msg  # 5 bases at most
+    msg = message_of(params('controller', **{'feedforward.theta': [1.0] * 8}))
+    assert 'controller.feedforward.theta' in msg and '1 .. 7' in msg  # 7 bases at most
     msg = message_of(params('controller', **{'feedforward.theta': [1.0, 2.0, 3.0]}))
     assert 'feedforward.theta = [1.0, 2.0, 3.0] has 3 values' in msg  # 2 bases
 
