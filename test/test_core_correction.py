@@ -164,22 +164,24 @@ class LateTrials:
 
 
 def test_a_trial_with_late_commands_is_judged_by_its_corrected_error(monkeypatch):
-    # Trial 4 of 5 has 10 % late commands: its raw error is several times the best one,
-    # which the divergence guard (factor 2) would take for divergence; judged by the
-    # error corrected for them (within the correction's doubt) it is not. What it teaches
-    # carries the correction's residual (the model error times what the late commands
-    # did): near the floor the next on-time trial is worse by up to that (measured: 3.3 x
-    # the best of 1.5e-7 m), and the guard takes the best f back then.
+    # Trial 4 of 5 has 10 % late commands: its raw error is many times the best one,
+    # which the divergence guard (factor 2) would take for divergence. Near the floor
+    # what the late commands did is more than the error left to learn: the trial is
+    # not learned from (the update would teach the correction's residual, the model
+    # error times that), nothing is rolled back, and trial 5 runs the same f on time.
     cfg = small_config(dict(TWO_MOVES, error_limit=0.05), *NOMINAL)
     backend = LateTrials(cfg, 3, 0.1)
     learner = FeedforwardLearner.from_parameters(cfg['ilc_learner'], divergence_factor=2.0)
     rms = learner.run_ilc(backend, 5)
     assert rms[3] > 10.0 * min(rms[:3]), rms  # raw: what the late commands did
-    assert not any(e.startswith('trial 4') for e in learner.events), learner.events
-    assert rms[4] < 5.0 * min(rms[:3]), rms
-    # Without the doubt (guard on the corrected rms alone) trial 4 itself is rolled back.
+    assert [e for e in learner.events if e.startswith('trial 4')] == [
+        e for e in learner.events if 'not learned from: its late commands' in e], learner.events
+    assert not any('rolled back' in e for e in learner.events), learner.events
+    assert rms[4] < 1.5 * rms[2], rms  # the f of trial 4 again, on time
+    # Without the doubt (the corrected rms taken as exact) trial 4 is rolled back.
     backend = LateTrials(cfg, 3, 0.1)
     strict = FeedforwardLearner.from_parameters(cfg['ilc_learner'], divergence_factor=2.0)
     monkeypatch.setattr(learning, 'LATE_CORRECTION_DOUBT', 0.0)
     strict.run_ilc(backend, 4)
-    assert any(e.startswith('trial 4') for e in strict.events), strict.events
+    assert any(e.startswith('trial 4') and 'rolled back' in e for e in strict.events), \
+        strict.events

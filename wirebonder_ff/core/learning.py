@@ -58,6 +58,9 @@ _PARAMETERS = {'wf_relative': 'ilc.wf_relative', 'we': 'ilc.we',
 #: Relative uncertainty of the late-command correction (the model error of SP_hat) [-].
 LATE_CORRECTION_DOUBT = 0.1
 
+#: A trial whose correction doubt exceeds this fraction of the best rms is not learned from.
+LATE_SKIP_FRACTION = 0.5
+
 
 def _rms(x):
     return float(np.sqrt(np.mean(x * x)))
@@ -404,8 +407,16 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         run.last_judged = judged
         # The correction is as good as SP_hat: a growth within its uncertainty (a tenth of
         # what the late commands did, test/test_core_correction.py) is not divergence.
-        doubt = LATE_CORRECTION_DOUBT * _rms(run.sp.apply(rec.u_applied - rec.u)) if late \
-            else 0.0
+        effect = _rms(run.sp.apply(rec.u_applied - rec.u)) if late else 0.0
+        doubt = LATE_CORRECTION_DOUBT * effect
+        if doubt > LATE_SKIP_FRACTION * run.best_rms:
+            # What the late commands did is more than the error left to learn: the
+            # update would teach the correction's residual. Run the same f again.
+            self.events.append(f'trial {j + 1}: not learned from: its late commands '
+                               f'({rec.meta.get("late", 0)}) did {effect:.3g} m rms, the '
+                               f'best trial has {run.best_rms:.3g} m')
+            run.report(j, rec)
+            return
         if judged < run.best_rms:
             run.best_rms, run.best_f = judged, rec.f.copy()
         elif judged - doubt > self.divergence_factor * run.best_rms:

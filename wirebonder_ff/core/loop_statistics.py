@@ -31,6 +31,7 @@ class LoopStatistics:
         self.samples = 0
         self.window_start = time.monotonic()
         self.window_samples = 0
+        np.percentile(self._period[:2], [50, 99])  # numpy's lazy set-up (15 ms) happens here
 
     def tick(self, now):
         """Record one loop iteration at monotonic time ``now`` [s]."""
