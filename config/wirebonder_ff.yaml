@@ -24,7 +24,7 @@ plant_simulator:
     publish_clock: true
     diagnostics_period: 1.0      # s
     realtime_priority: 50        # realtime: SCHED_FIFO priority (0 = normal scheduler)
-    command_timeout: 0.02        # s, realtime: no answer this long -> amplifier off
+    command_timeout: 0.01        # s, realtime: no answer this long -> amplifier off
     brake_damping: 150.0         # N s/m, dynamic brake while the amplifier is off
 
 controller:

@@ -113,7 +113,7 @@ PARAMETERS = {
         _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
         _p('heartbeat', 0.2, 'lockstep: republish the waiting sample after this long [s]',
            0.01, 60.0),
-        _p('command_timeout', 0.02, 'realtime: when the oldest unanswered sample was '
+        _p('command_timeout', 0.01, 'realtime: when the oldest unanswered sample was '
            'published this long ago the amplifier is off (no current, dynamic brake) [s]',
            0.001, 10.0),
         _p('realtime_priority', 50, 'realtime: SCHED_FIFO priority of the process, 0 = the '
