@@ -142,36 +142,18 @@ def lq_tracking_loop(a, b, c, d, target, lam):
     Minimises ``sum_k (target_k - C x_k - D f_k)^2 + lam_k f_k^2`` subject to
     ``x_(k+1) = A x_k + B f_k``, ``x_0 = 0``: backward Riccati recursion from
     ``P_N = 0`` with time-varying gains, costate sweep from ``s_N = 0``, then the
-    forward state sweep. O(N) time, O(N n) memory.
+    forward state sweep. O(N) time, O(N n) memory. The time-invariant case of the
+    friction-aware NOILC's recursion (:func:`wirebonder_ff.core.friction.ltv_tracking`,
+    one level), which the O(N) NOILC solver does not use.
     """
+    from .core.friction import ltv_tracking
     a = np.atleast_2d(np.asarray(a, dtype=float))
-    bv = np.asarray(b, dtype=float).reshape(-1)
-    cv = np.asarray(c, dtype=float).reshape(-1)
-    dv = float(np.asarray(d, dtype=float).reshape(-1)[0])
     target = np.asarray(target, dtype=float)
     lam = np.broadcast_to(np.asarray(lam, dtype=float), target.shape)
-    n_samples, n = target.size, a.shape[0]
-    gains = np.empty((n_samples, n))
-    offsets = np.empty(n_samples)
-    p = np.zeros((n, n))
-    s = np.zeros(n)
-    qcc = np.outer(cv, cv)
-    for k in range(n_samples - 1, -1, -1):
-        pb = p @ bv
-        r = dv * dv + lam[k] + bv @ pb
-        kk = (pb @ a + dv * cv) / r
-        gains[k] = kk
-        offsets[k] = (dv * target[k] + bv @ s) / r
-        a_cl = a - np.outer(bv, kk)
-        s = a_cl.T @ s + (cv - dv * kk) * target[k]
-        p = qcc + a.T @ p @ a - np.outer(kk, kk) * r
-        p = 0.5 * (p + p.T)
-    f = np.empty(n_samples)
-    x = np.zeros(n)
-    for k in range(n_samples):
-        f[k] = offsets[k] - gains[k] @ x
-        x = a @ x + bv * f[k]
-    return f
+    return ltv_tracking(a[None], np.zeros(target.size, dtype=int),
+                        np.asarray(b, dtype=float).reshape(-1),
+                        np.asarray(c, dtype=float).reshape(-1),
+                        float(np.asarray(d, dtype=float).reshape(-1)[0]), target, lam)
 
 
 def plain_scan(ms, w, z0):

@@ -27,6 +27,7 @@ from .noilc import NoilcSolution
 from .sensitivity import ProcessSensitivity
 
 __all__ = ['FrictionEstimate', 'estimate_friction', 'friction_damping', 'FrictionNoilc',
+           'ltv_tracking',
            'SIGNIFICANT_FRACTION']
 
 #: The friction model is used when F_c / Kf exceeds this fraction of the peak |command|.
@@ -215,14 +216,40 @@ class FrictionNoilc:
         q = friction_damping(y, self.estimate, sample_time)
         levels = np.rint(q * _LEVELS).astype(int)
         target = (np.asarray(error, dtype=float) + self.apply(levels, f_j)) / self._sigma
-        f = _ltv_tracking(self._a, levels, self._b, self._c, self._d, target,
-                          self._weights(f_j.size))
+        f = ltv_tracking(self._a, levels, self._b, self._c, self._d, target,
+                         self._weights(f_j.size))
         predicted = error - self.apply(levels, f - f_j)
         return NoilcSolution(f=f, predicted_error=predicted, transient=f.size)
 
 
-def _ltv_tracking(a_levels, levels, b, c, d, target, lam):
-    """Minimise sum (target - C x - D f)^2 + lam f^2, x+ = A_k x + B f, x0 = 0."""
+def ltv_tracking(a_levels, levels, b, c, d, target, lam):
+    """
+    Solve time-varying finite-horizon LQ tracking by Riccati and costate sweeps, O(N).
+
+    Minimises ``sum_k (target_k - C x_k - D f_k)^2 + lam_k f_k^2`` subject to
+    ``x_(k+1) = A_(levels[k]) x_k + B f_k``, ``x_0 = 0``.
+
+    Parameters
+    ----------
+    a_levels : numpy.ndarray
+        State matrices, shape ``(n_levels, n, n)``.
+    levels : numpy.ndarray
+        Index into ``a_levels`` per sample, shape ``(N,)``, integer.
+    b, c : numpy.ndarray
+        Input and output vectors, shape ``(n,)``.
+    d : float
+        Feedthrough.
+    target : numpy.ndarray
+        Target output, shape ``(N,)``.
+    lam : numpy.ndarray
+        Input weight per sample, shape ``(N,)``.
+
+    Returns
+    -------
+    numpy.ndarray
+        The minimising input f, shape ``(N,)``.
+
+    """
     n_samples, n = target.size, b.size
     gains = np.empty((n_samples, n))
     offsets = np.empty(n_samples)
