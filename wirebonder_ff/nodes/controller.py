@@ -414,6 +414,10 @@ class ControllerNode(Node):
                                     'command ramped to zero and held there')
         elif self.source_fault and not reason:
             self.get_logger().info('servo topics have one source again: trials allowed')
+            # The waiting sample and the plant time followed may be the intruder's: forget
+            # them; the plant's next sample (lockstep: its heartbeat) is followed afresh.
+            self.pending = None
+            self.last_stamp = self.last_answered = -1
         self.source_fault = reason
         if reason and self.servo.active:
             self._abort_for(f'servo topic fault: {reason}')
