@@ -407,7 +407,8 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         run.last_judged = judged
         # The correction is as good as SP_hat: a growth within its uncertainty (a tenth of
         # what the late commands did, test/test_core_correction.py) is not divergence.
-        effect = _rms(run.sp.apply(rec.u_applied - rec.u)) if late else 0.0
+        # SP_hat delta is what corrected_error added (bridged lost samples aside).
+        effect = _rms(error - rec.e) if late else 0.0
         doubt = LATE_CORRECTION_DOUBT * effect
         if doubt > LATE_SKIP_FRACTION * run.best_rms:
             # What the late commands did is more than the error left to learn: the

@@ -193,8 +193,7 @@ class ControllerNode(Node):
                              for topic in ('reference', 'tracking_error', 'feedforward')]
         self.diag_pub = self.create_publisher(DiagnosticArray, 'diagnostics', 10)
         self._encoder_sub = self.create_subscription(JointState, 'encoder', self._on_encoder,
-                                                     qos,
-                                                     callback_group=group)
+                                                     qos, callback_group=group)
         if self.mode == 'realtime':
             self.poll = self._poll  # run_nodes serves it with poll_loop
             self.poll_subscriptions = [self._encoder_sub]  # answer as soon as y_k arrives

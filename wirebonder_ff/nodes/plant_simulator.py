@@ -249,7 +249,8 @@ class PlantSimulatorNode(Node):
     def _newest_before(self, w):
         """Return the newest stamp index <= ``w`` received in the ring (-1: none)."""
         ring_k = self._ring_k
-        for k in range(w, max(w - 100, -1), -1):
+        # Nothing newer than the newest came: usually one look (w itself, or the newest).
+        for k in range(min(w, self._newest_k), max(w - 100, -1), -1):
             if ring_k[k % _PUBLISHED_RING] == k:
                 return k
         return -1
