@@ -4,7 +4,8 @@ Lost samples: a relay process between plant and controller drops messages.
 The plant publishes on ``encoder_raw`` (``-r encoder:=encoder_raw``) and/or the
 controller on ``current_command_raw``; a relay process (the inline script :data:`RELAY`,
 run with this interpreter) forwards them to the names the other side listens on and
-drops a seeded random 5 % of them. In realtime the relay runs under SCHED_FIFO like the
+drops a seeded random 5 % of them (10 % in the realtime encoder test).
+In realtime the relay runs under SCHED_FIFO like the
 servo processes (a network does not wait for CPU time; on the normal scheduler behind
 them, a realtime trial here once aborted at the error limit, most likely from its delays).
 
@@ -13,8 +14,8 @@ them, a realtime trial here once aborted at the error limit, most likely from it
   only costs time: every trial completes with ``meta['lost'] == 0``, and run_ilc gives
   the offline core's trials number for number.
 - realtime (1 kHz), encoder: the controller counts the stamps it never saw in
-  ``meta['lost']`` (4-7 % of 139 samples here: the relay's 5 % and what the depth-1
-  queues lose on a busy machine); ``ilc_learner`` learns from no
+  ``meta['lost']`` (the relay's drops: the servo queue of 16 loses nothing itself);
+  ``ilc_learner`` learns from no
   trial above ``ilc.max_bad_fraction`` and fails run_ilc with the reason after three in
   a row (which trials are learned from: test_faults_learner_node.py).
 - realtime, commands: the plant counts every sample whose command was dropped as late
@@ -118,7 +119,7 @@ def _statuses(messages, prefix):
             for msg in messages for status in msg.status if status.name.startswith(prefix)]
 
 
-def _start(ros, params, mode, pairs, learner=True):
+def _start(ros, params, mode, pairs, learner=True, drop=None):
     """Start the plant and controller (remapped to the relay), the learner and the relay."""
     remap = {src.split(':')[0]: ['-r', f'{src.split(":")[1]}:={src.split(":")[0]}']
              for src in pairs}
@@ -128,7 +129,8 @@ def _start(ros, params, mode, pairs, learner=True):
     if learner:
         cmds.append(node_command('ilc_learner', params))
         names.append('ilc_learner')
-    cmds.append([sys.executable, '-c', RELAY, mode, str(DROP), '3'] + list(pairs))
+    cmds.append([sys.executable, '-c', RELAY, mode, str(DROP if drop is None else drop), '3']
+                + list(pairs))
     return launched(cmds, ros.env, names=names + ['relay'])
 
 
@@ -183,7 +185,9 @@ def test_realtime_lost_samples_are_counted_and_not_learned_from(tmp_path):
     data = _realtime_config({'ilc.trials': 3, 'trial_timeout': 10.0})
     params = write_config(tmp_path / 'params.yaml', data)
     with ros_context() as ros:
-        with _start(ros, params, 'realtime', [ENCODER]) as procs:
+        # 10 %: with the servo queue the controller loses nothing itself, and at 5 % a
+        # 139-sample trial kept <= 1 lost sample about once in 16 runs (Poisson, mean 4.5).
+        with _start(ros, params, 'realtime', [ENCODER], drop=0.1) as procs:
             procs[3].wait_for_output('relay ready', 30.0)
             client = NodeClient(ros, procs=procs)
             client.wait_for_nodes(['plant_simulator', 'controller', 'ilc_learner'])
