@@ -63,6 +63,7 @@ ilc_learner:
     ilc.initial: nominal         # nominal (F(theta_nom) r) | zero (feedback only)
     ilc.robust_filter: true      # robustness filter Q from the identified FRF
     ilc.friction_model: true     # NOILC through the Coulomb friction found in trial 1
+    ilc.noise_gain: true         # lower the learning gain near the trial-to-trial noise
     ilc.robust_margin: 0.1
     ilc.trials: 15
     ilc.wf_relative: 1.0e-6      # wf = wf_relative * we * max|SP_hat|^2

@@ -70,7 +70,8 @@ def shared_learner(nominal_model, wf_relative=1e-6, **kwargs):
         _LEARNERS[key] = FeedforwardLearner(nominal_model, wf_relative=wf_relative)
     learner = _LEARNERS[key]
     learner.reset()
-    defaults = {'divergence_factor': 2.0, 'max_rollbacks': 3, 'initial': 'nominal'}
+    defaults = {'divergence_factor': 2.0, 'max_rollbacks': 3, 'initial': 'nominal',
+                'noise_gain': True}
     for name, value in {**defaults, **kwargs}.items():
         setattr(learner, name, value)
     return learner

@@ -68,7 +68,11 @@ def test_method_holds(name):
     out = cached(HOLDS[name])
     assert out['events'] == []
     assert out['ratio'][-1] <= 1.5, out['ratio']
-    assert out['phi'] == pytest.approx(1.0, abs=0.03)
+    # At depth 0.02 phi is 40 x the peak command: atanh(x / phi) differs from x / phi by
+    # (x / phi)^2 / 3 < 2e-4, so phi is weakly determined (its own std 1-1.5 %; measured
+    # -1.7 % / -3.1 % without / with ilc.noise_gain) and a 5 % error changes f by 1e-5.
+    tol = 0.05 if name == 'depth_0.02' else 0.03
+    assert out['phi'] == pytest.approx(1.0, abs=tol)
     assert out['theta2'] == pytest.approx(1.0, abs=0.01)
     assert out['clipped'] == 0 and out['saturated'] == 0
 
@@ -106,7 +110,10 @@ def test_infeasible_saturation_stalls_noilc_and_biases_the_fit():
     assert out['depth'] > 0.98
     assert min(out['ratio']) > 100.0
     assert out['saturated'] > 0 or out['peak_f'] > 12.0   # beyond u_max
-    assert abs(out['theta2'] - 1.0) > 0.02  # biased (4.5 % measured)
+    # The fit is biased beyond its targets: plain NOILC theta2 +4.7 %, phi +11 %; with
+    # ilc.noise_gain (the stalled error counts as unpredicted, the gain drops) theta2
+    # -0.8 %, phi +4.7 %.
+    assert abs(out['theta2'] - 1.0) > 0.01 or abs(out['phi'] - 1.0) > 0.03
 
 
 @pytest.mark.parametrize('i_max', [1e3, 1e4])

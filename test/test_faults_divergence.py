@@ -24,6 +24,11 @@ and a model far too light converges in the low band, then lets the error creep b
 
 Through the nodes (lockstep, three processes) the 0.1 x case gives the same trials,
 events and learned f as the core.
+
+These figures are plain NOILC's: ``ilc.noise_gain`` is off here. With it on, what the
+wrong SP_hat does not predict counts as noise and lowers the learning gain once the
+error stops falling, which slows the divergence (4 x with the guard: rolled back twice
+and kept the best f instead of stopping after three rollbacks).
 """
 
 import functools
@@ -42,6 +47,9 @@ from wirebonder_ff.core.simulated_backend import SimulationBackend
 pytestmark = pytest.mark.slow
 
 TRUE_MASS = 0.9
+#: Plain NOILC: what a wrong SP_hat fails to predict also lowers the noise-aware gain
+#: (ilc.noise_gain), which slows the divergence the guard is tested against.
+NOISE_GAIN = False
 NOMINAL_MASS = 0.93  # the default nominal model (+3 %)
 
 
@@ -50,7 +58,8 @@ def _data(mass_factor, trials=10, error_limit=None):
     controller = dict(loop, **({} if error_limit is None else {'error_limit': error_limit}))
     return config_dict(plant=loop, controller=controller,
                        learner={'model.mass': NOMINAL_MASS * mass_factor,
-                                'ilc.trials': trials, 'ilc.initial': 'zero'})
+                                'ilc.trials': trials, 'ilc.initial': 'zero',
+                                'ilc.noise_gain': NOISE_GAIN})
 
 
 def _learner(config, guard=True):

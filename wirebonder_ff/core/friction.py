@@ -28,12 +28,17 @@ from .sensitivity import ProcessSensitivity
 
 __all__ = ['FrictionEstimate', 'estimate_friction', 'friction_damping', 'FrictionNoilc',
            'ltv_tracking',
-           'SIGNIFICANT_FRACTION']
+           'SIGNIFICANT_FRACTION', 'ESTIMATE_CUTOFF']
 
 #: The friction model is used when F_c / Kf exceeds this fraction of the peak |command|.
 SIGNIFICANT_FRACTION = 0.002
 #: Commands below this fraction of the peak |command| enter the fit (saturation ~linear).
 _SMALL_COMMAND = 0.3
+#: Low-pass of the estimate, a fraction of Nyquist (600 Hz at 2 kHz): the friction
+#: force steps within a sample or two at every velocity reversal of a move, and a
+#: lower cut-off smears the step (at 150 Hz F_c/Kf came out 25 % low on friction 5 %,
+#: and NOILC through it 1.93 x the floor against 1.36 x at 600 Hz, scripts/plant_study.py).
+ESTIMATE_CUTOFF = 0.6
 _LEVELS = 32  # sech^2 levels of the damping (closed loops precomputed per level)
 
 
@@ -72,7 +77,7 @@ class FrictionEstimate:
                 'significant': bool(self.significant), 'samples': int(self.samples)}
 
 
-def estimate_friction(y, u_applied, sample_time, delay_samples, cutoff_hz=150.0):
+def estimate_friction(y, u_applied, sample_time, delay_samples, cutoff=ESTIMATE_CUTOFF):
     """
     Fit F_c / Kf and v_s to one trial.
 
@@ -85,8 +90,9 @@ def estimate_friction(y, u_applied, sample_time, delay_samples, cutoff_hz=150.0)
     delay_samples : int
         Loop delay d plus the model's input delay [samples]: ``u_applied[k]``
         acts over ``[t_k+d, t_k+d+1]``.
-    cutoff_hz : float
-        Cut-off of the zero-phase low-pass on y and the current [Hz].
+    cutoff : float
+        Cut-off of the zero-phase low-pass on y and the current, as a fraction
+        of the Nyquist frequency [-], in (0, 1).
 
     Returns
     -------
@@ -97,7 +103,9 @@ def estimate_friction(y, u_applied, sample_time, delay_samples, cutoff_hz=150.0)
     y = np.asarray(y, dtype=float)
     u = np.asarray(u_applied, dtype=float)
     d = int(delay_samples)
-    b, a = butter(2, min(2.0 * cutoff_hz * sample_time, 0.9))
+    if not 0.0 < cutoff < 1.0:
+        raise ValueError(f'cutoff = {cutoff!r} must be in (0, 1) (a fraction of Nyquist)')
+    b, a = butter(2, cutoff)
     current = np.concatenate([np.zeros(d), u[:u.size - d]])  # over [t_k, t_k+1]
     current = filtfilt(b, a, 0.5 * (current + np.concatenate([[0.0], current[:-1]])))
     v = np.gradient(filtfilt(b, a, y)) / sample_time

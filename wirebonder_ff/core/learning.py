@@ -52,7 +52,8 @@ _PARAMETERS = {'wf_relative': 'ilc.wf_relative', 'we': 'ilc.we',
                'divergence_factor': 'ilc.divergence_factor', 'candidates': 'fit.candidates',
                'initial': 'ilc.initial',
                'robust_filter': 'ilc.robust_filter', 'robust_margin': 'ilc.robust_margin',
-               'robust_k_std': 'ilc.robust_k_std', 'friction_model': 'ilc.friction_model'}
+               'robust_k_std': 'ilc.robust_k_std', 'friction_model': 'ilc.friction_model',
+               'noise_gain': 'ilc.noise_gain'}
 
 
 #: Relative uncertainty of the late-command correction (the model error of SP_hat) [-].
@@ -60,6 +61,10 @@ LATE_CORRECTION_DOUBT = 0.1
 
 #: A trial whose correction doubt exceeds this fraction of the best rms is not learned from.
 LATE_SKIP_FRACTION = 0.5
+#: Least learning gain of the noise-aware update (``ilc.noise_gain``).
+NOISE_GAIN_MIN = 0.1
+#: The gain is lowered only once the error's mean square falls by less than this factor.
+NOISE_GAIN_STALL = 0.5
 
 
 def _rms(x):
@@ -86,6 +91,10 @@ class _NoilcRun:
     gains: object = None  # the controller's PidGains
     friction: object = None  # FrictionEstimate of the first trial, or None
     friction_solver: object = None  # FrictionNoilc on run.solver, or None
+    predicted: object = None  # SP_hat's prediction of the next trial's error [m], or None
+    last_error: object = None  # the corrected error of the last update [m]
+    noise_ms: float = math.inf  # least innovation mean square / 2 so far [m^2]
+    gains_used: list = field(default_factory=list)  # the learning gain of every update
 
     def report(self, j, rec):
         if self.progress is not None:
@@ -127,6 +136,11 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         Required margin and uncertainty width of Q (:mod:`.robustness`).
     identify_settings : dict, optional
         ``identify.*`` parameters (default: the table's defaults).
+    friction_model : bool
+        Learn through the Coulomb friction found in the first trial (:mod:`.friction`).
+    noise_gain : bool
+        Lower the learning gain once the error is near the trial-to-trial noise
+        that SP_hat cannot predict (:meth:`_noise_gain`).
 
     """
 
@@ -134,7 +148,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
                  ilc_bf_w_relative=1e-8, max_bad_fraction=0.01, divergence_factor=2.0,
                  max_rollbacks=3, candidates=None, initial='nominal', robust_filter=True,
                  robust_margin=0.1, robust_k_std=3.0, identify_settings=None,
-                 friction_model=True):
+                 friction_model=True, noise_gain=True):
         self.candidates = tuple(DEFAULT_CANDIDATES if candidates is None else candidates)
         if not isinstance(nominal_model, NominalModel):
             nominal_model = NominalModel.from_plant_parameters(nominal_model)
@@ -144,6 +158,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         self.initial = initial
         self.robust_filter = bool(robust_filter)
         self.friction_model = bool(friction_model)
+        self.noise_gain = bool(noise_gain)
         self.friction = None  # FrictionEstimate of the last run_ilc (diagnostics)
         self.robust_margin = float(robust_margin)
         self.robust_k_std = float(robust_k_std)
@@ -222,6 +237,8 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         self.identification = None  # IdentificationResult of the last identify()
         self.measured_frf = None    # FrfEstimate of a refused identification
         self.learned_under = None  # servo rate, model, feedback of the learning (a dict)
+        self.learning_gains = []  # the learning gain of every update of the last run_ilc
+        self.noise_rms = None  # its estimate of the trial-to-trial noise rms [m], or None
 
     def _learning_under(self, backend_sample_time, gains):
         self.learned_under = learning_context(self.nominal_model, backend_sample_time, gains)
@@ -372,9 +389,12 @@ class FeedforwardLearner(MachineSteps, FitSteps):
                         prior=list(self.noilc_rms) if keep else [], keep=keep,
                         progress=progress, gains=backend.gains)
         self.events = []
+        self.learning_gains, self.noise_rms = run.gains_used, None
         self._design_robustness(run, backend.gains)
         for j in range(int(trials)):
             self._noilc_trial(backend, run, j)
+            if math.isfinite(run.noise_ms):
+                self.noise_rms = math.sqrt(run.noise_ms)
         self._keep_best(run)
         return run.rms
 
@@ -426,12 +446,46 @@ class FeedforwardLearner(MachineSteps, FitSteps):
             self._roll_back(run, j, f'{what} {judged:.3g} m > {self.divergence_factor:g} x '
                                     f'best {run.best_rms:.3g} m')
             return
+        if run.predicted is not None:
+            # What SP_hat did not predict: the trial-to-trial noise S (v_(j+1) - v_j),
+            # twice the noise's mean square, plus the model error of the step (large
+            # while the steps are: the least estimate of the call is kept).
+            innovation = error - run.predicted
+            run.noise_ms = min(run.noise_ms, 0.5 * float(np.mean(innovation ** 2)))
         friction = self._friction_solver(run, rec)
         step = run.solver.update(error, rec.f) if friction is None else \
             friction.update(error, rec.f, rec.y, run.sp.sample_time)
-        run.f = self._filtered(run, step.f)
+        filtered = self._filtered(run, step.f)
+        gain = self._noise_gain(run, error)
+        run.last_error = error
+        run.f = rec.f + gain * (filtered - rec.f)
+        if filtered is step.f:
+            run.predicted = error - gain * (error - step.predicted_error)
+        else:
+            run.predicted = error - run.sp.apply(run.f - rec.f)
         self.next_feedforward = run.f
         run.report(j, rec)  # after the update: a saved state includes it
+
+    def _noise_gain(self, run, error):
+        """
+        Return the learning gain of this update, in [NOISE_GAIN_MIN, 1].
+
+        ``1 - sigma^2 / ms(e_j)``: the share of the error's mean square that is
+        not trial-to-trial noise (``sigma^2`` the noise estimate of the call), once
+        the error has stopped falling fast (its mean square fell by less than
+        ``NOISE_GAIN_STALL`` over the last update; before that the estimate is
+        mostly the model error of the large steps). 1 with ``noise_gain`` off.
+        At a gain g NOILC learns a share g of the noise of every trial: the noise
+        part of the error settles at ``2 / (2 - g)`` times its mean square
+        instead of up to 2 times (f = f_j + g (f_NOILC - f_j)).
+        """
+        ms = float(np.mean(error * error))
+        gain = 1.0
+        previous = math.inf if run.last_error is None else float(np.mean(run.last_error ** 2))
+        if self.noise_gain and math.isfinite(run.noise_ms) and ms > NOISE_GAIN_STALL * previous:
+            gain = min(1.0, max(NOISE_GAIN_MIN, 1.0 - run.noise_ms / ms))
+        run.gains_used.append(gain)
+        return gain
 
     def _friction_solver(self, run, rec):
         """
@@ -483,6 +537,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         run.rollbacks += 1
         self.feedforward = run.best_f
         self.next_feedforward = run.f = run.best_f
+        run.predicted = None  # SP_hat predicted the rolled-back f's error
         if run.rollbacks > self.max_rollbacks:
             raise LearningError(
                 f'NOILC diverges ({why} after {run.rollbacks - 1} rollbacks); kept the best '

@@ -62,12 +62,14 @@ class MachineSteps:
 
         ``ilc.initial = nominal``: ``F(theta_nom) r`` with ``theta_nom = (d/Kf,
         m/Kf)`` of the nominal model (the controller computes it from the task's
-        r: the ``linear`` mode, zero at rest); ``zero``: none.
+        r: the ``linear`` mode, zero at rest), previewed by the model's drive
+        delay ``model.delay_samples`` like a fitted feedforward; ``zero``: none.
         """
         if self.initial == 'zero':
             return FeedforwardSpec('none')
         m = self.nominal_model
-        return FeedforwardSpec('linear', theta=(m.damping_over_kf, m.mass_over_kf))
+        return FeedforwardSpec('linear', theta=(m.damping_over_kf, m.mass_over_kf),
+                               preview_samples=int(m.delay_samples))
 
     def _design_robustness(self, run, gains):
         """

@@ -214,7 +214,10 @@ class IlcLearnerNode(Node):
         peak = self.learner.feedforward
         return {'trials': trials, 'task_id': self.learner.task_id,
                 'rms_error': [float(f'{v:.9g}') for v in rms], 'events': self.learner.events,
-                'peak_feedforward': None if peak is None else float(abs(peak).max())}
+                'peak_feedforward': None if peak is None else float(abs(peak).max()),
+                'learning_gain': [round(g, 4) for g in self.learner.learning_gains],
+                'noise_rms': (None if self.learner.noise_rms is None
+                              else float(f'{self.learner.noise_rms:.4g}'))}
 
     def _fit_wiener(self):
         if self.learner.feedforward is None:
