@@ -14,7 +14,8 @@ Steps of :func:`run_experiment`:
 4. the cost landscape over (phi, theta2) at the optimal theta1 (paper Fig. 6);
 5. task flexibility: ILC-BF relearns theta per single-move reference, linear and
    Wiener (phi fixed), and the spread of theta2 across references (paper Fig. 7);
-6. extrapolation: one trial per unseen reference with each fitted feedforward;
+6. extrapolation: one trial per unseen reference with each fitted feedforward
+   (after two unmeasured run-in trials with it, ``studies.RUN_IN_TRIALS``);
    then the same for every model of ``fit.candidates``, and ILC-BF per reference
    for some of them (:func:`wirebonder_ff.studies.model_study`).
 
@@ -92,7 +93,8 @@ from .learned_params import FILE_NAME, write_spec_params
 from .offline_driver import OfflineDriver
 from .recording import record_driver, TrialBagWriter
 from .report import target_rows, targets_table, write_report, write_results
-from .studies import model_study, ratio as _ratio, references as _references
+from .studies import measured_trial, model_study, ratio as _ratio, references as _references
+from .studies import RUN_IN_TRIALS
 from .studies import single_move as _single_move, task_flexibility as _task_flexibility
 from .truth import noise_floor_rms, plant_summary as _plant_summary
 from .wallclock import mode_config, MODES, servo_counts
@@ -175,9 +177,9 @@ def chosen_spec(results):
     return model_spec(ModelFit.from_dict(best, entry))
 
 
-def _checked_trial(driver, spec):
-    """Run one trial; raise RuntimeError if it was aborted."""
-    rec = driver.trial(spec)
+def _checked_trial(driver, spec, run_in=0):
+    """Run one trial (after ``run_in`` unmeasured ones); raise RuntimeError if aborted."""
+    rec = measured_trial(driver, spec, run_in)
     if rec.meta.get('aborted'):
         raise RuntimeError(f'the {spec.mode} trial was aborted (tracking error beyond '
                            'error_limit)')
@@ -238,7 +240,8 @@ def _extrapolation(config, driver, fits):
     for d, a in _references(config, 'extrapolation.'):
         driver.set_task(_single_move(config.task, d, a))
         entry = {'distance': d, 'acceleration': a}
-        entry.update({f'rms_{m}': _checked_trial(driver, s).rms_error for m, s in specs.items()})
+        entry.update({f'rms_{m}': _checked_trial(driver, s, RUN_IN_TRIALS).rms_error
+                      for m, s in specs.items()})
         refs.append(entry)
     means = {m: float(np.mean([r[f'rms_{m}'] for r in refs])) for m in specs}
     return {'references': refs, 'rms_error_linear': means['linear'],

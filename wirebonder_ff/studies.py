@@ -5,7 +5,9 @@ The per-reference studies of ``reproduce``: task flexibility and the feedforward
 reference, linear and Wiener). :func:`model_study` evaluates every model of the
 learner's ``fit.candidates`` fit (:mod:`wirebonder_ff.core.feedforward_models`)
 on references not used for fitting: its extrapolation rms (one trial per
-``extrapolation.*`` reference with the model's fitted feedforward) and the
+``extrapolation.*`` reference with the model's fitted feedforward, after
+:data:`RUN_IN_TRIALS` unmeasured ones with the same feedforward,
+:func:`measured_trial`) and the
 spread of its mass parameter (the theta of the ``acceleration`` basis) relearned
 by ILC-BF, the model's nonlinearity fixed, per ``flexibility.*`` reference.
 ILC-BF per reference costs ``ilc_bf.trials`` trials per reference and model, so
@@ -22,10 +24,20 @@ from .core.model_specs import model_spec, restore_models
 from .core.reference import TaskSpec
 
 __all__ = ['ratio', 'spread', 'single_move', 'references', 'task_flexibility',
-           'model_study', 'MODEL_ILC_BF']
+           'model_study', 'measured_trial', 'MODEL_ILC_BF', 'RUN_IN_TRIALS']
 
 #: Values of the reproduce parameter ``models.ilc_bf``.
 MODEL_ILC_BF = ('chosen', 'all')
+
+#: Unmeasured trials with a feedforward before its measured extrapolation trial. A trial
+#: starts from the state the last one left (in lockstep and offline no time passes between
+#: trials): after another model's poor trial a Coulomb-friction stage is still creeping
+#: back at the start (27 um = 1200 x the noise floor at 5 % friction, the PID integrator
+#: against a damping of F_c / v_s at rest), which the next trial's error inherits (420 x
+#: the floor rms for a feedforward at 6 x); the trial after that is still at 11-17 x. Two
+#: run-in trials measure every feedforward from its own repeated state, as a machine
+#: repeating the task sees it.
+RUN_IN_TRIALS = 2
 
 
 def _silent(*_args, **_kwargs):
@@ -78,13 +90,39 @@ def task_flexibility(config, driver, progress):
             'ratio': ratio(spreads['linear'], spreads['wiener'])}
 
 
+def measured_trial(driver, spec, run_in=RUN_IN_TRIALS):
+    """
+    Run a feedforward ``run_in`` times unmeasured, then once more; return the last record.
+
+    Parameters
+    ----------
+    driver : object
+        The reproduce driver (``trial(spec)``), its task set.
+    spec : wirebonder_ff.core.feedforward.FeedforwardSpec
+        The feedforward.
+    run_in : int
+        Unmeasured trials first (:data:`RUN_IN_TRIALS`), >= 0.
+
+    Returns
+    -------
+    wirebonder_ff.core.trials.TrialRecord
+        The measured trial, or the first aborted one.
+
+    """
+    for _ in range(int(run_in)):
+        rec = driver.trial(spec)
+        if rec.meta.get('aborted'):
+            return rec
+    return driver.trial(spec)
+
+
 def _extrapolation_rms(config, driver, choice):
     """Rms error per model and extrapolation reference (None: the trial aborted)."""
     per = {name: [] for name in choice.fits}
     for d, a in references(config, 'extrapolation.'):
         driver.set_task(single_move(config.task, d, a))
         for name, fit in choice.fits.items():
-            rec = driver.trial(model_spec(fit))
+            rec = measured_trial(driver, model_spec(fit))
             per[name].append(None if rec.meta.get('aborted') else float(rec.rms_error))
     return per
 
