@@ -25,6 +25,7 @@ from wirebonder_ff.learn import learn_from_bag, main as learn_main, select_noilc
 from wirebonder_ff.learned_params import (controller_key, read_learned_params,
                                           write_learned_params)
 from wirebonder_ff.recording import BagError, recorded, TrialBagWriter
+from wirebonder_ff.studies import RUN_IN_TRIALS
 import yaml
 
 TASK = {'task.distances': [0.01], 'task.accelerations': [50.0], 'task.dwell': 0.01,
@@ -325,7 +326,8 @@ def test_reproduce_records_every_trial_and_learn_agrees(tmp_path):
     assert [r.rms_error for r in noilc] == results['noilc']['rms_error']
     bf = load_config(config)['ilc_learner']['ilc_bf.trials']
     flex = len(results['task_flexibility']['references'])
-    ext = len(results['extrapolation']['references'])
+    # each extrapolation trial after its run-in trials with the same feedforward
+    ext = len(results['extrapolation']['references']) * (1 + RUN_IN_TRIALS)
     # identification, NOILC, the two fitted feedforwards, ILC-BF (linear and Wiener),
     # extrapolation; the model study: extrapolation per model, ILC-BF per compared model
     study = len(results['models']) * ext + \
