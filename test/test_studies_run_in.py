@@ -21,6 +21,8 @@ from wirebonder_ff.studies import measured_trial, RUN_IN_TRIALS, single_move
 
 
 class _Record:
+    """The metadata of a trial record."""
+
     def __init__(self, index, aborted):
         self.meta = {'aborted': aborted, 'index': index}
 
