@@ -32,6 +32,7 @@ controller:
     servo_rate_hz: 2000.0        # Hz, must equal the plant's
     mode: lockstep               # lockstep | realtime, must equal the plant's
     servo.delay_samples: 2       # samples, must equal the plant's
+    servo.continuation_samples: 24  # commands sent ahead for late ones (realtime)
     feedback.kp: 2842.446        # A/m   (60 Hz bandwidth, lead ratio 3)
     feedback.ki: 107157.69       # A/(m s)
     feedback.kd: 20.10619        # A s/m

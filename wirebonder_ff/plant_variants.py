@@ -19,7 +19,10 @@ and all combined:
   default task: 0.72 N .. 3.6 N);
 - force ripple 2-5 % over a 20-40 mm period;
 - a current loop of 1-3 kHz; 0-2 samples of transport delay;
-- ``combined``: all of them at once, at middle values.
+- ``combined``: all of them at once, at middle values, the saturation depth 0.70 (the
+  heavier, weaker stage needs x ~ 6.6 A at its peak: algebraic i_max 11.5 A);
+  ``combined_deep`` the same with i_max 8.5 A, depth 1.1: beyond the ranges (the
+  variant of sessions 3-4, kept to show where the method stops).
 
 ``config_for(variant)`` returns the validated :class:`~wirebonder_ff.core.config.Config`.
 """
@@ -72,6 +75,15 @@ def _scaled(name, mass_factor, kf_factor, description):
                  'model.motor_constant': _KF_HAT * kf_factor})
 
 
+def _combined(i_max):
+    """Return the plant overrides of every deviation at once, saturation ``i_max`` [A]."""
+    return {'mass': _M * 1.15, 'motor_constant': _KF * 0.9, 'i_max': i_max,
+            'saturation.shape': 'algebraic', 'flex_frequency_hz': 500.0,
+            'flex_damping': 0.02, **_friction(0.03), 'force_ripple.amplitude': 0.03,
+            'force_ripple.period': 0.03, 'current_loop.bandwidth_hz': 2000.0,
+            'delay_samples': 1}
+
+
 def _friction(fraction):
     return {'friction.coulomb': round(fraction * PEAK_MOTOR_FORCE, 4),
             'friction.smoothing_velocity': 1e-3}
@@ -118,13 +130,13 @@ VARIANTS = (
     PlantVariant('delay_1', 'one sample of transport delay', plant={'delay_samples': 1}),
     PlantVariant('delay_2', 'two samples of transport delay', plant={'delay_samples': 2}),
     PlantVariant(
-        'combined', 'mass +15 %, Kf -10 % (model told), i_max 8.5 A algebraic, flex 500 Hz '
-        'damping 0.02, friction 3 %, ripple 3 % over 30 mm, current loop 2 kHz, 1 sample delay',
-        plant={'mass': _M * 1.15, 'motor_constant': _KF * 0.9, 'i_max': 8.5,
-               'saturation.shape': 'algebraic', 'flex_frequency_hz': 500.0,
-               'flex_damping': 0.02, **_friction(0.03), 'force_ripple.amplitude': 0.03,
-               'force_ripple.period': 0.03, 'current_loop.bandwidth_hz': 2000.0,
-               'delay_samples': 1},
+        'combined', 'mass +15 %, Kf -10 % (model told), i_max 11.5 A algebraic (depth 0.70), '
+        'flex 500 Hz damping 0.02, friction 3 %, ripple 3 % over 30 mm, current loop 2 kHz, '
+        '1 sample delay', plant=_combined(11.5),
+        learner={'model.mass': _M_HAT * 1.15, 'model.motor_constant': _KF_HAT * 0.9}),
+    PlantVariant(
+        'combined_deep', 'combined with i_max 8.5 A: depth 1.1, beyond the 0.75 of the ranges',
+        plant=_combined(8.5),
         learner={'model.mass': _M_HAT * 1.15, 'model.motor_constant': _KF_HAT * 0.9}),
 )
 

@@ -62,6 +62,10 @@ def _p(*args, **kwargs):
 
 _MODES = ('lockstep', 'realtime')
 
+#: Most commands sent ahead with a command (``servo.continuation_samples``; the plant
+#: keeps this many of every command it receives).
+MAX_CONTINUATION = 64
+
 
 #: Default measured saturation curve of ``saturation.shape: table``: the default
 #: tanh (i_max = 10 A) sampled at 0 .. 30 A, odd extension below 0.
@@ -125,6 +129,9 @@ PARAMETERS = {
         _p('servo.delay_samples', 2, 'loop delay d from y_k to the application of its '
            'command [samples] (equal in plant_simulator and controller; realtime needs >= 1: '
            'the command has d periods to arrive)', 0, 100),
+        _p('servo.continuation_samples', 24, 'commands sent ahead with every command, for '
+           'the plant to apply while later ones are late (realtime): the feedback term held, '
+           'the feedforward followed [samples], 0 = none', 0, MAX_CONTINUATION),
         _p('feedback.kp', 2842.446, 'PID proportional gain [A/m]', 0.0, 1e9),
         _p('feedback.ki', 107157.69, 'PID integral gain [A/(m s)]', 0.0, 1e12),
         _p('feedback.kd', 20.10619, 'PID derivative gain [A s/m]', 0.0, 1e6),

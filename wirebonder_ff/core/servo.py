@@ -138,6 +138,8 @@ class ServoController:
         self._home_k = 0
         self._coasting = False
         self.delay_samples = int(delay_samples)
+        self._track_k = None  # trial sample of the last step, when it tracked
+        self._feedback_term = 0.0  # C e of that step [A]
 
     def continue_from(self, previous):
         """
@@ -305,6 +307,7 @@ class ServoController:
         """
         if applied is not None and self._record is not None:
             self._note_applied(applied)
+        self._track_k = None
         y = float(y)
         if not math.isfinite(y):
             return self._step_reject()
@@ -379,7 +382,9 @@ class ServoController:
         k = self._k
         r_k = self._r[k]
         e = r_k - y
-        u, sat = self._limit(self.feedback.update(e) + self._f[k])
+        fb = self.feedback.update(e)
+        u, sat = self._limit(fb + self._f[k])
+        self._track_k, self._feedback_term = k, fb
         rec = self._record
         rec[1, k] = y
         rec[2, k] = e
@@ -390,8 +395,36 @@ class ServoController:
         self.hold_position = r_k
         self.last_command = u
         if abs(e) > self.error_limit:
+            self._track_k = None
             self._abort(u)
         return u
+
+    def continuation(self, out):
+        """
+        Fill ``out`` with the commands for the next samples, should no reading come.
+
+        ``out[i]`` is for ``i + 1`` samples after the last step: while tracking,
+        the feedback term of the last step held and the feedforward followed,
+        ``clip(C e_k + f[k + 1 + i])`` (f past the trial's end: its last value);
+        otherwise the last command held. The plant applies it to a sample whose
+        command is late (realtime), so that only the feedback is held, not the
+        feedforward of a sample the trial has passed.
+
+        Parameters
+        ----------
+        out : list of float or numpy.ndarray
+            Filled in place [A], its length the continuation's.
+
+        """
+        k = self._track_k
+        if k is None or self._k != k + 1:
+            for i in range(len(out)):
+                out[i] = self.last_command
+            return
+        f, fb, u_max, last = self._f, self._feedback_term, self.u_max, len(self._f) - 1
+        for i in range(len(out)):
+            u = fb + f[min(k + 1 + i, last)]
+            out[i] = u_max if u > u_max else (-u_max if u < -u_max else u)
 
     def _limit(self, u):
         if u > self.u_max:
@@ -477,6 +510,7 @@ class ServoController:
 
         """
         y = float(y)
+        self._track_k = None
         if math.isfinite(y):
             self.previous_measurement, self.last_measurement = self.last_measurement, y
         if self._ramp == 0 and not self._coasting and self.last_command != 0.0:
@@ -491,6 +525,7 @@ class ServoController:
         return u
 
     def _abort(self, u):
+        self._track_k = None
         self._meta.setdefault('abort_reason', 'tracking error beyond error_limit')
         self._meta['aborted'] = True
         self._meta['samples_run'] = self._k

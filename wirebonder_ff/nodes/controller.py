@@ -206,6 +206,8 @@ class ControllerNode(Node):
                           callback_group=MutuallyExclusiveCallbackGroup())
         self._command = JointState()
         self._command.name = ['x']
+        # Commands sent ahead with every command (effort[1:]), for late ones (realtime).
+        self._continuation = [0.0] * self.values['servo.continuation_samples']
         self._monitor = [Float64(), Float64(), Float64()]
         self.scheduling = (realtime_scheduling(self, self.values['realtime_priority'])
                            if self.mode == 'realtime' else 'SCHED_OTHER (lockstep)')
@@ -480,7 +482,12 @@ class ControllerNode(Node):
         msg = self._command
         msg.header.stamp.sec = t_ns // 1_000_000_000
         msg.header.stamp.nanosec = t_ns % 1_000_000_000
-        msg.effort = [u]
+        cont = self._continuation
+        if cont:
+            self.servo.continuation(cont)
+            msg.effort = [u, *cont]
+        else:
+            msg.effort = [u]
         self.command_pub.publish(msg)
         self.last_answered = t_ns
 

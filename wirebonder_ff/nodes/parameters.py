@@ -31,7 +31,8 @@ _ALWAYS_READ_ONLY = {
                         'friction.smoothing_velocity', 'force_ripple.amplitude',
                         'force_ripple.period', 'current_loop.bandwidth_hz', 'delay_samples',
                         'servo.delay_samples'},
-    'controller': {'mode', 'servo_rate_hz', 'realtime_priority', 'servo.delay_samples'},
+    'controller': {'mode', 'servo_rate_hz', 'realtime_priority', 'servo.delay_samples',
+                   'servo.continuation_samples'},
 }
 
 

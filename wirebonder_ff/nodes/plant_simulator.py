@@ -5,8 +5,10 @@ Wraps :class:`wirebonder_ff.core.plant.HammersteinPlant`. Topics (relative names
 ``encoder`` (sensor_msgs/JointState, position[0] = y_k [m], header.stamp = t_k,
 effort[0] = the command applied from t_k-1 to t_k [A], as a drive reports its current)
 out, ``current_command`` (sensor_msgs/JointState, effort[0] = u_k [A], stamp = the
-t_k it answers) in, ``clock`` (rosgraph_msgs/Clock, simulated time, lockstep with
-``publish_clock``) and ``diagnostics`` out.
+t_k it answers, effort[1:] = the commands for the samples after it should theirs be
+late: the controller's ``servo.continuation_samples``) in, ``clock``
+(rosgraph_msgs/Clock, simulated time, lockstep with ``publish_clock``) and
+``diagnostics`` out.
 
 The loop delay ``servo.delay_samples`` = d (both modes, equal to the controller's):
 the command answering y_k is applied over [t_k+d, t_k+d+1]
@@ -26,8 +28,10 @@ Modes (parameter ``mode``, fixed at start):
   - d, the answer to the sample published d periods before (the command answering
   y_k has until t_k+d to arrive; d = 0 is refused). A command that has not
   arrived by then makes the sample late, and the newest command that did arrive
-  (an answer to an older sample) is held. The loop sleeps until the deadline,
-  then takes the commands directly from the subscription on the main thread (no
+  (an answer to an older sample, u_j) is continued: its ``effort[w - j]`` (the
+  controller's feedback term held, the trial's feedforward followed), the last one
+  sent ahead beyond them, u_j itself when none were sent. The loop sleeps until
+  the deadline, then takes the commands directly from the subscription on the main thread (no
   executor wake-up per sample, no second Python thread competing for the
   interpreter), and runs the executor for services and timers in between. A
   sample counts as missed when it was late or the loop woke more than half a
@@ -55,7 +59,7 @@ from .messages import ns_to_stamp, publish_status, servo_qos, stamp_to_ns
 from .parameters import check_overrides, declare_from_table, ParameterGuard
 from ..core.config import check_loop_delay, Config
 from ..core.loop_statistics import LoopStatistics
-from ..core.parameter_table import node_defaults
+from ..core.parameter_table import MAX_CONTINUATION, node_defaults
 from ..core.plant import HammersteinPlant
 from ..core.trials import CommandDelay
 from ..processes import PLANT_SIMULATOR
@@ -104,6 +108,10 @@ class PlantSimulatorNode(Node):
         self._ring_u = np.zeros(_PUBLISHED_RING)
         self._ring_k = np.full(_PUBLISHED_RING, -1, dtype=np.int64)
         self._ring_wall = np.zeros(_PUBLISHED_RING, dtype=np.int64)
+        # ... and the commands sent ahead with each (effort[1:]), how many of them.
+        self._ring_c = np.zeros((_PUBLISHED_RING, MAX_CONTINUATION))
+        self._ring_m = np.zeros(_PUBLISHED_RING, dtype=np.int64)
+        self.continued_samples = 0  # late samples given a command sent ahead
         self._published_wall = np.zeros(_PUBLISHED_RING, dtype=np.int64)
         self._newest_k = -1  # stamp index of the newest command received
         # Publishers / subscriptions.
@@ -162,7 +170,7 @@ class PlantSimulatorNode(Node):
     def _on_command(self, msg):
         t_ns = stamp_to_ns(msg.header.stamp)
         if self.mode == 'realtime':  # the executor took it between deadlines: keep it
-            self._keep(t_ns, self._command_value(msg), time.time_ns())
+            self._keep(t_ns, msg, time.time_ns())
             return
         expected = self.plant.sample * self.period_ns
         if t_ns != expected:
@@ -197,8 +205,7 @@ class PlantSimulatorNode(Node):
         got = take_with_info(self._command_sub)
         while got is not None:  # the commands that came since the last deadline
             msg, info = got
-            self._keep(stamp_to_ns(msg.header.stamp), self._command_value(msg),
-                       info['received_timestamp'])
+            self._keep(stamp_to_ns(msg.header.stamp), msg, info['received_timestamp'])
             got = take_with_info(self._command_sub)
         period = self.period
         deadline = self._next_deadline
@@ -213,7 +220,12 @@ class PlantSimulatorNode(Node):
         braked = False
         if k >= 0:
             i = k % _PUBLISHED_RING
-            self._held = float(self._ring_u[i])
+            m = int(self._ring_m[i])
+            if late and m:  # the newest command's continuation: feedback held, f followed
+                self._held = float(self._ring_c[i, min(w - k, m) - 1])
+                self.continued_samples += 1
+            else:
+                self._held = float(self._ring_u[i])
             if not late:  # from publishing y_w to receiving u_w, on the system clock
                 self.stats.latency((int(self._ring_wall[i]) -
                                     int(self._published_wall[i])) * 1e-9)
@@ -236,12 +248,27 @@ class PlantSimulatorNode(Node):
             self._next_deadline = now + period
         return True
 
-    def _keep(self, t_ns, u, received_wall_ns):
-        """Keep a received command by its stamp (realtime); foreign stamps are counted."""
+    def _keep(self, t_ns, msg, received_wall_ns):
+        """
+        Keep a received command by its stamp (realtime); foreign stamps are counted.
+
+        ``effort[0]`` is u_k, ``effort[1:]`` (up to ``MAX_CONTINUATION``) the
+        commands for the samples after it should their own be late; a
+        continuation with a non-finite value is dropped (and counted).
+        """
         if not self._ours(t_ns):
             return
         k = t_ns // self.period_ns
         i = k % _PUBLISHED_RING
+        u = self._command_value(msg)
+        m = min(len(msg.effort) - 1, MAX_CONTINUATION)
+        if m > 0:
+            row = self._ring_c[i]
+            row[:m] = msg.effort[1:m + 1]
+            if not np.all(np.isfinite(row[:m])):
+                self.nonfinite_commands += 1
+                m = 0
+        self._ring_m[i] = max(m, 0)
         self._ring_u[i], self._ring_k[i], self._ring_wall[i] = u, k, received_wall_ns
         if k > self._newest_k:
             self._newest_k = k
@@ -302,6 +329,7 @@ class PlantSimulatorNode(Node):
                       late_samples=self.late_samples, deadline_misses=self.overruns,
                       missed_samples=self.missed, miss_fraction=self.missed / samples,
                       command_timeouts=self.command_timeouts,
+                      continued_samples=self.continued_samples,
                       stale_commands=self.stale_commands,
                       nonfinite_commands=self.nonfinite_commands,
                       command_publishers=self.command_publishers,
