@@ -329,9 +329,13 @@ def test_reproduce_records_every_trial_and_learn_agrees(tmp_path):
     # each extrapolation trial after its run-in trials with the same feedforward
     ext = len(results['extrapolation']['references']) * (1 + RUN_IN_TRIALS)
     # identification, NOILC, the two fitted feedforwards, ILC-BF (linear and Wiener),
-    # extrapolation; the model study: extrapolation per model, ILC-BF per compared model
-    study = len(results['models']) * ext + \
-        len(results['model_choice']['ilc_bf_models']) * flex * bf
+    # extrapolation; the model study: extrapolation per model, ILC-BF per compared model,
+    # except for the models whose feedforward is the Wiener or linear fit's (measured_in)
+    models = results['models']
+    again = [n for n in models if not models[n].get('measured_in')]
+    assert sorted(n for n in models if n not in again) == ['linear', 'paper']
+    study = len(again) * ext + \
+        len([n for n in results['model_choice']['ilc_bf_models'] if n in again]) * flex * bf
     assert len(records) == len(excitation) + len(noilc) + 2 + 2 * flex * bf + 2 * ext + study
     fit = results['wiener_fit']
     assert read_learned_params(out / 'learned_params.yaml')[1] == {

@@ -17,7 +17,8 @@ import pytest
 from wirebonder_ff.core.feedforward import FeedforwardSpec
 from wirebonder_ff.core.simulated_backend import SimulationBackend
 from wirebonder_ff.plant_variants import config_for
-from wirebonder_ff.studies import measured_trial, RUN_IN_TRIALS, single_move
+from wirebonder_ff.studies import measured_trial, RUN_IN_TRIALS, same_feedforward
+from wirebonder_ff.studies import single_move
 
 
 class _Record:
@@ -77,3 +78,23 @@ def test_run_in_removes_the_previous_trials_friction_transient(friction_backend)
     after_run_in = measured_trial(SimpleNamespace(trial=backend.run), truth).rms_error
     assert right_after > 20.0 * repeated  # the creep back to the start (27 um)
     assert after_run_in < 1.3 * repeated
+
+
+def test_same_feedforward_to_nine_digits_and_nothing_else():
+    a = FeedforwardSpec('wiener', theta=(0.2, 0.06), phi=10.0, preview_samples=1)
+    assert same_feedforward(a, FeedforwardSpec('wiener', theta=(0.2 * (1 + 1e-12), 0.06),
+                                               phi=10.0, preview_samples=1))
+    for other in (FeedforwardSpec('wiener', theta=(0.2 * (1 + 1e-6), 0.06), phi=10.0,
+                                  preview_samples=1),
+                  FeedforwardSpec('wiener', theta=(0.2, 0.06), phi=10.0),
+                  FeedforwardSpec('wiener', theta=(0.2, 0.06), phi=10.001, preview_samples=1),
+                  FeedforwardSpec('wiener', theta=(0.2, 0.06), phi=10.0, preview_samples=1,
+                                  nonlinearity='algebraic'),
+                  FeedforwardSpec('linear', theta=(0.2, 0.06), preview_samples=1),
+                  FeedforwardSpec('wiener', theta=(0.2, 0.06, 0.1), phi=10.0, preview_samples=1,
+                                  bases=('velocity', 'acceleration', 'coulomb'))):
+        assert not same_feedforward(a, other), other
+    c = FeedforwardSpec('linear', theta=(0.2, 0.06, 0.1), bases=('velocity', 'acceleration',
+                                                                 'coulomb'))
+    assert not same_feedforward(c, FeedforwardSpec('linear', theta=(0.2, 0.06, 0.1),
+                                                   bases=c.bases, coulomb_velocity=0.002))

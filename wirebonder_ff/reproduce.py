@@ -249,6 +249,22 @@ def _extrapolation(config, driver, fits):
             'ratio': _ratio(means['wiener'], means['linear'])}
 
 
+def _measured(results, fits):
+    """
+    Return the Wiener and linear fits' trials for the model study to reuse.
+
+    The paper model's feedforward is the Wiener fit's, the linear model's the
+    linear fit's: their extrapolation trials and ILC-BF per reference (steps
+    5-6) are the ones the model study would run again.
+    """
+    flex = results['task_flexibility']['references']
+    extra = results['extrapolation']['references']
+    return {mode: {'spec': _spec_of(fits[mode]),
+                   'extrapolation': [r[f'rms_{mode}'] for r in extra],
+                   'mass_parameters': [r[f'theta2_{mode}'] for r in flex]}
+            for mode in ('wiener', 'linear')}
+
+
 _Target = namedtuple('_Target', 'name what target value check kind')
 
 #: The targets of docs/method.md; ``value`` is None for those measured elsewhere.
@@ -340,7 +356,8 @@ def run_experiment(config, driver, progress=print, config_path=None):
     progress('[6/6] extrapolation to unseen references')
     results['extrapolation'] = _extrapolation(config, driver, fits)
     progress('      feedforward models: extrapolation and ILC-BF per reference')
-    results.update(model_study(config, driver, fits, floor, progress))
+    results.update(model_study(config, driver, fits, floor, progress,
+                               known=_measured(results, fits)))
     results['targets'] = _evaluate_targets(results)
     results['seconds'] = time.perf_counter() - t0
     results['signals'] = {**signals, **bode_signals(bode)}

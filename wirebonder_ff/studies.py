@@ -24,7 +24,8 @@ from .core.model_specs import model_spec, restore_models
 from .core.reference import TaskSpec
 
 __all__ = ['ratio', 'spread', 'single_move', 'references', 'task_flexibility',
-           'model_study', 'measured_trial', 'MODEL_ILC_BF', 'RUN_IN_TRIALS']
+           'model_study', 'measured_trial', 'same_feedforward', 'MODEL_ILC_BF',
+           'RUN_IN_TRIALS']
 
 #: Values of the reproduce parameter ``models.ilc_bf``.
 MODEL_ILC_BF = ('chosen', 'all')
@@ -116,12 +117,53 @@ def measured_trial(driver, spec, run_in=RUN_IN_TRIALS):
     return driver.trial(spec)
 
 
-def _extrapolation_rms(config, driver, choice):
+def same_feedforward(a, b):
+    """
+    Tell whether two FeedforwardSpecs give the same feedforward (to 1e-9 relative).
+
+    Same mode, bases, nonlinearity, shape parameters and preview; gains and phi
+    equal to 1e-9 relative (a fit stored and restored, or the paper model's fit
+    and the Wiener fit, differ in the last digits).
+    """
+    def close(x, y):
+        x, y = np.atleast_1d(np.asarray(x, dtype=float)), np.atleast_1d(np.asarray(y, float))
+        return x.shape == y.shape and bool(np.allclose(x, y, rtol=1e-9, atol=0.0))
+
+    if (a.mode, a.bases, a.preview_samples) != (b.mode, b.bases, b.preview_samples):
+        return False
+    if a.mode == 'wiener' and a.nonlinearity != b.nonlinearity:
+        return False
+    fields = ['theta']
+    if a.mode == 'wiener':
+        fields += ['knots', 'log_slopes'] if a.nonlinearity == 'monotone' else ['phi']
+    if 'coulomb' in a.bases:
+        fields.append('coulomb_velocity')
+    if 'ripple_sin' in a.bases or 'ripple_cos' in a.bases:
+        fields.append('ripple_period')
+    return all(close(getattr(a, f), getattr(b, f)) for f in fields)
+
+
+def _known(choice, name, known):
+    """Return the measured entry of ``known`` for model ``name``'s feedforward, or None."""
+    spec = model_spec(choice.fits[name])
+    for entry in (known or {}).values():
+        if same_feedforward(spec, entry['spec']):
+            return entry
+    return None
+
+
+def _extrapolation_rms(config, driver, choice, known=None):
     """Rms error per model and extrapolation reference (None: the trial aborted)."""
     per = {name: [] for name in choice.fits}
+    measured = {name: _known(choice, name, known) for name in choice.fits}
+    for name, entry in measured.items():
+        if entry is not None and entry.get('extrapolation') is not None:
+            per[name] = list(entry['extrapolation'])
     for d, a in references(config, 'extrapolation.'):
         driver.set_task(single_move(config.task, d, a))
         for name, fit in choice.fits.items():
+            if measured[name] is not None and measured[name].get('extrapolation') is not None:
+                continue
             rec = measured_trial(driver, model_spec(fit))
             per[name].append(None if rec.meta.get('aborted') else float(rec.rms_error))
     return per
@@ -134,14 +176,23 @@ def _ilc_bf_models(config, choice):
     return list(dict.fromkeys(n for n in (choice.best, 'paper', 'linear') if n in choice.fits))
 
 
-def _mass_parameters(config, driver, choice, which, progress):
+def _mass_parameters(config, driver, choice, which, progress, known=None):
     """ILC-BF per flexibility reference and model: the final theta of acceleration."""
     trials = config['ilc_learner']['ilc_bf.trials']
     per = {name: [] for name in which}
+    run = []
+    for name in which:
+        entry = _known(choice, name, known)
+        if entry is not None and entry.get('mass_parameters') is not None:
+            per[name] = list(entry['mass_parameters'])
+        else:
+            run.append(name)
+    if not run:
+        return per
     for i, (d, a) in enumerate(references(config, 'flexibility.')):
-        progress(f'  models, reference {i + 1}: ILC-BF of {", ".join(which)}')
+        progress(f'  models, reference {i + 1}: ILC-BF of {", ".join(run)}')
         driver.set_task(single_move(config.task, d, a))
-        for name in which:
+        for name in run:
             result = driver.ilc_bf('model', trials, model=name)
             bases = choice.fits[name].spec.bases
             per[name].append(result['theta'][bases.index('acceleration')]
@@ -149,7 +200,7 @@ def _mass_parameters(config, driver, choice, which, progress):
     return per
 
 
-def model_study(config, driver, fits, noise_floor, progress=_silent):
+def model_study(config, driver, fits, noise_floor, progress=_silent, known=None):
     """
     Extrapolation rms and mass-parameter spread of every fitted model.
 
@@ -165,6 +216,14 @@ def model_study(config, driver, fits, noise_floor, progress=_silent):
         Rms of the noise-induced error [m].
     progress : callable
         ``progress(message)``.
+    known : dict, optional
+        Feedforwards already measured on the same references: {label: {``spec``
+        (FeedforwardSpec), ``extrapolation`` (rms per extrapolation reference
+        [m]), ``mass_parameters`` (the acceleration theta per flexibility
+        reference from ILC-BF)}}. A model whose feedforward is the same
+        (:func:`same_feedforward`: the paper model's fit is the Wiener fit, the
+        linear model's the linear fit) takes these instead of running the
+        trials again; its entry says so in ``measured_in``.
 
     Returns
     -------
@@ -182,9 +241,9 @@ def model_study(config, driver, fits, noise_floor, progress=_silent):
     if not data or not data.get('models'):
         return {}
     choice = restore_models(data)
-    rms = _extrapolation_rms(config, driver, choice)
+    rms = _extrapolation_rms(config, driver, choice, known)
     which = _ilc_bf_models(config, choice)
-    mass = _mass_parameters(config, driver, choice, which, progress)
+    mass = _mass_parameters(config, driver, choice, which, progress, known)
     models = {}
     means = {n: (None if not v or any(x is None for x in v) else float(np.mean(v)))
              for n, v in rms.items()}
@@ -197,6 +256,10 @@ def model_study(config, driver, fits, noise_floor, progress=_silent):
                         'extrapolation_over_floor': ratio(means[name], noise_floor),
                         'spread': spread(values) if measured else None,
                         'mass_parameters': values if measured else None}
+        same = {label for label, k in (known or {}).items()
+                if same_feedforward(model_spec(choice.fits[name]), k['spec'])}
+        if same:
+            models[name]['measured_in'] = sorted(same)
     summary = dict(data.get('model_choice', {}))
     summary['ilc_bf_models'] = which
     best, paper = choice.fits[choice.best], choice.fits.get('paper')
