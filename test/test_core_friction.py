@@ -12,8 +12,8 @@ from dataclasses import replace
 import numpy as np
 from numpy.testing import assert_allclose
 from wirebonder_ff.core.config import config_from_dict
-from wirebonder_ff.core.friction import (estimate_friction, friction_damping, FrictionEstimate,
-                                         FrictionNoilc)
+from wirebonder_ff.core.friction import (ESTIMATE_CUTOFF, estimate_cutoff, estimate_friction,
+                                         friction_damping, FrictionEstimate, FrictionNoilc)
 from wirebonder_ff.core.noilc import NoilcSolver
 from wirebonder_ff.core.nominal import NominalModel
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
@@ -93,3 +93,20 @@ def test_noilc_meets_the_floor_target_with_one_percent_friction():
         results[model] = min(driver.learner.run_ilc(driver.backend, 8))
     floor = noise_floor_rms(config, len(driver.backend.reference))
     assert results[True] <= 1.5 * floor < results[False]
+
+
+def test_estimate_cutoff_stays_below_the_identified_modes():
+    assert estimate_cutoff(TS) == ESTIMATE_CUTOFF == estimate_cutoff(TS, (0.0,))
+    assert estimate_cutoff(TS, (800.0, 300.0)) == 0.5 * 300.0 / 1000.0  # half the lowest
+    assert estimate_cutoff(TS, (5000.0,)) == ESTIMATE_CUTOFF
+
+
+def test_a_flexible_mode_is_not_taken_for_friction():
+    config = config_for('flex_300')
+    driver = OfflineDriver(config)
+    rec = driver.backend.run(driver.learner.initial_spec())
+    delay = driver.backend.delay_samples
+    # Passed at 600 Hz the 300 Hz mode reads as a Coulomb force; below it, it does not.
+    assert estimate_friction(rec.y, rec.u_applied, TS, delay, ESTIMATE_CUTOFF).significant
+    assert not estimate_friction(rec.y, rec.u_applied, TS, delay,
+                                 estimate_cutoff(TS, (300.0,))).significant

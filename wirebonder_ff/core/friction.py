@@ -28,7 +28,7 @@ from .sensitivity import ProcessSensitivity
 
 __all__ = ['FrictionEstimate', 'estimate_friction', 'friction_damping', 'FrictionNoilc',
            'ltv_tracking',
-           'SIGNIFICANT_FRACTION', 'ESTIMATE_CUTOFF']
+           'SIGNIFICANT_FRACTION', 'ESTIMATE_CUTOFF', 'MODE_MARGIN', 'estimate_cutoff']
 
 #: The friction model is used when F_c / Kf exceeds this fraction of the peak |command|.
 SIGNIFICANT_FRACTION = 0.002
@@ -38,7 +38,12 @@ _SMALL_COMMAND = 0.3
 #: force steps within a sample or two at every velocity reversal of a move, and a
 #: lower cut-off smears the step (at 150 Hz F_c/Kf came out 25 % low on friction 5 %,
 #: and NOILC through it 1.93 x the floor against 1.36 x at 600 Hz, scripts/plant_study.py).
+#: The learner lowers it to half the lowest identified flexible mode
+#: (:data:`MODE_MARGIN`): the force balance has no mode, and a 300 Hz one passed at
+#: 600 Hz reads as friction (flex_300: "found" and NOILC through it 10 x the floor).
 ESTIMATE_CUTOFF = 0.6
+#: The cut-off is at most this fraction of the lowest identified flexible mode.
+MODE_MARGIN = 0.5
 _LEVELS = 32  # sech^2 levels of the damping (closed loops precomputed per level)
 
 
@@ -123,6 +128,30 @@ def estimate_friction(y, u_applied, sample_time, delay_samples, cutoff=ESTIMATE_
         if cost < best[0]:
             best = (cost, float(vs), float(theta[2]))
     return FrictionEstimate(max(best[2], 0.0), best[1], peak, int(np.count_nonzero(use)))
+
+
+def estimate_cutoff(sample_time, flex_frequency_hz=()):
+    """
+    Return the low-pass cut-off of :func:`estimate_friction` for a model [-, of Nyquist].
+
+    Parameters
+    ----------
+    sample_time : float
+        Ts [s].
+    flex_frequency_hz : sequence of float
+        The model's flexible modes [Hz] (identified).
+
+    Returns
+    -------
+    float
+        ``ESTIMATE_CUTOFF``, or ``MODE_MARGIN`` x the lowest mode if that is lower.
+
+    """
+    nyquist = 0.5 / sample_time
+    modes = [f for f in flex_frequency_hz if f > 0.0]
+    if not modes:
+        return ESTIMATE_CUTOFF
+    return min(ESTIMATE_CUTOFF, MODE_MARGIN * min(modes) / nyquist)
 
 
 def friction_damping(y, estimate, sample_time):

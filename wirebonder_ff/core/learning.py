@@ -30,7 +30,7 @@ from .config import nominal_model_from
 from .correction import bad_fraction, corrected_error
 from .feedforward import FeedforwardSpec
 from .feedforward_models import DEFAULT_CANDIDATES
-from .friction import estimate_friction, FrictionNoilc
+from .friction import estimate_cutoff, estimate_friction, FrictionNoilc
 from .identify_run import (identification_from_state, identification_state,
                            identify_settings as _identify_settings)
 from .ilc_bf import IlcBfResult
@@ -447,10 +447,17 @@ class FeedforwardLearner(MachineSteps, FitSteps):
                                     f'best {run.best_rms:.3g} m')
             return
         if run.predicted is not None:
-            # What SP_hat did not predict: the trial-to-trial noise S (v_(j+1) - v_j),
-            # twice the noise's mean square, plus the model error of the step (large
-            # while the steps are: the least estimate of the call is kept).
+            # What SP_hat did not predict: the trial-to-trial noise S (v_(j+1) - v_j)
+            # plus the model error of the step. The part along the predicted change (a
+            # gain error: the saturation, the friction's linearisation) is regressed out;
+            # near convergence that takes trial j's noise too, so half the rest is
+            # between sigma^2 / 2 and sigma^2: low, which errs to learning more noise,
+            # never to slowing. The least estimate of the call is kept.
             innovation = error - run.predicted
+            change = run.last_error - run.predicted
+            cc = float(change @ change)
+            if cc > 0.0:
+                innovation = innovation - (float(innovation @ change) / cc) * change
             run.noise_ms = min(run.noise_ms, 0.5 * float(np.mean(innovation ** 2)))
         friction = self._friction_solver(run, rec)
         step = run.solver.update(error, rec.f) if friction is None else \
@@ -498,7 +505,9 @@ class FeedforwardLearner(MachineSteps, FitSteps):
             return None
         if run.friction is None:
             delay = self.delay_samples + self.nominal_model.delay_samples
-            run.friction = estimate_friction(rec.y, rec.u_applied, run.sp.sample_time, delay)
+            cutoff = estimate_cutoff(run.sp.sample_time, self.nominal_model.flex_frequency_hz)
+            run.friction = estimate_friction(rec.y, rec.u_applied, run.sp.sample_time, delay,
+                                             cutoff)
             self.friction = run.friction
             if run.friction.significant:
                 self.events.append(
