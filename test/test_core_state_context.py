@@ -59,18 +59,27 @@ def test_the_same_conditions_keep_everything(learned):
     np.testing.assert_array_equal(loaded.wiener.theta, learner.wiener.theta)
 
 
-@pytest.mark.parametrize('change', ['task', 'model', 'feedback'])
+@pytest.mark.parametrize('change', ['task', 'model', 'feedback', 'drive delay', 'current loop',
+                                    'loop_delay'])
 def test_a_task_model_or_feedback_change_drops_noilc_and_keeps_the_fit(learned, change):
     config, backend, learner, path = learned
     extra, sample_time, gains, task = {}, backend.sample_time, backend.gains, learner.task_id
+    delay = backend.delay_samples
     if change == 'task':
         task = 'another-task'
     elif change == 'model':
         extra = {'model.mass': 1.3 * config['ilc_learner']['model.mass']}
+    elif change == 'drive delay':
+        extra = {'model.delay_samples': 1}
+    elif change == 'current loop':
+        extra = {'model.current_loop_hz': 2000.0}
+    elif change == 'loop_delay':
+        delay += 1
     else:
         gains = replace(gains, kp=2.0 * gains.kp)
+    change = 'model' if change in ('drive delay', 'current loop') else change
     loaded = _loaded(config, path, **extra)
-    lines = check_learned_state(loaded, sample_time, gains, task)
+    lines = check_learned_state(loaded, sample_time, gains, task, delay)
     assert lines[0].startswith(f'learned under {change} '), lines
     assert 'noilc: dropped' in lines[1] and change in lines[1], lines
     assert lines[2].startswith('fit: kept'), lines
@@ -78,7 +87,7 @@ def test_a_task_model_or_feedback_change_drops_noilc_and_keeps_the_fit(learned, 
     np.testing.assert_array_equal(loaded.wiener.theta, learner.wiener.theta)
     assert loaded.linear is not None
     # Checked once: the kept state now counts as learned under these conditions.
-    assert check_learned_state(loaded, sample_time, gains, task) == []
+    assert check_learned_state(loaded, sample_time, gains, task, delay) == []
 
 
 def test_a_servo_rate_change_drops_everything(learned):
@@ -101,6 +110,21 @@ def test_a_state_without_conditions_is_kept_with_a_warning(learned):
     lines = check_learned_state(loaded, backend.sample_time, backend.gains, 'x')
     assert len(lines) == 1 and 'kept unchecked' in lines[0]
     assert loaded.feedforward is not None and loaded.wiener is not None
+
+
+def test_a_state_from_before_the_drive_delay_and_current_loop_fields_is_kept(learned):
+    config, backend, learner, path = learned
+    arrays, header = load_state(path)
+    for key in ('delay_samples', 'current_loop_hz'):
+        header['learned_under']['model'].pop(key)
+    header['learned_under'].pop('loop_delay')
+    loaded = FeedforwardLearner.from_parameters(config['ilc_learner'])
+    loaded.restore(arrays, header)
+    # Written before the fields existed: they were 0 then, as they are now; the loop
+    # delay unknown to the state is not compared.
+    assert check_learned_state(loaded, backend.sample_time, backend.gains, learner.task_id,
+                               backend.delay_samples) == []
+    assert loaded.feedforward is not None
 
 
 def test_differences_ignore_round_off_and_unknown_conditions():

@@ -240,8 +240,10 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         self.learning_gains = []  # the learning gain of every update of the last run_ilc
         self.noise_rms = None  # its estimate of the trial-to-trial noise rms [m], or None
 
-    def _learning_under(self, backend_sample_time, gains):
-        self.learned_under = learning_context(self.nominal_model, backend_sample_time, gains)
+    def _learning_under(self, backend_sample_time, gains, loop_delay=None):
+        delay = self.delay_samples if loop_delay is None else loop_delay
+        self.learned_under = learning_context(self.nominal_model, backend_sample_time, gains,
+                                              loop_delay=delay)
 
     def state(self):
         """

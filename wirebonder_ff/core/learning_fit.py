@@ -52,7 +52,7 @@ class FitSteps:
         if delay_samples is None:
             delay_samples = self.delay_samples
         sp = self.process_sensitivity(backend_sample_time, gains, delay_samples)
-        self._learning_under(backend_sample_time, gains)
+        self._learning_under(backend_sample_time, gains, delay_samples)
         # SP_hat holds the loop delay and the drive's (model.delay_samples): f_NOILC leads r
         # by both, so F(theta) acts on r previewed by both (the controller previews by the
         # loop delay and by feedforward.preview_samples = the drive's).

@@ -8,8 +8,9 @@ task. Loaded on another machine or after a change, it is never applied silently:
 only what still holds, per item:
 
 - the NOILC signal (learned f, its reference, the next f, the rms history) is
-  specific to all four: it is a sampled signal of one task, learned through
-  SP_hat (nominal model and feedback): any difference drops it;
+  specific to all of them: it is a sampled signal of one task, learned through
+  SP_hat (nominal model with its drive delay and current loop, feedback, loop
+  delay ``servo.delay_samples``): any difference drops it;
 - the Wiener and linear fits and the ILC-BF parameters (theta, phi) are physical
   feedforward parameters of the plant (A per m/s^2, per m/s, ...): a task, a model
   or a feedback change does not change the plant, so they are kept (with a
@@ -25,12 +26,16 @@ from dataclasses import asdict
 
 __all__ = ['DEPENDS', 'learning_context', 'differences', 'check_learned_state']
 
-DEPENDS = {'noilc': ('task', 'servo_rate_hz', 'model', 'feedback'),
+DEPENDS = {'noilc': ('task', 'servo_rate_hz', 'model', 'feedback', 'loop_delay'),
            'fit': ('servo_rate_hz',),
            'ilc_bf': ('servo_rate_hz',)}
 """Learned item -> the conditions it depends on (a difference in one drops it)."""
 
-_MODEL_FIELDS = ('mass', 'motor_constant', 'damping', 'flex_frequency_hz', 'flex_damping')
+_MODEL_FIELDS = ('mass', 'motor_constant', 'damping', 'flex_frequency_hz', 'flex_damping',
+                 'delay_samples', 'current_loop_hz')
+#: What a model field missing from a stored context was (states written before it).
+_MODEL_DEFAULTS = {'delay_samples': 0.0, 'current_loop_hz': 0.0, 'flex_frequency_hz': [],
+                   'flex_damping': []}
 
 
 def _plain(value):
@@ -39,7 +44,8 @@ def _plain(value):
     return float(value) if isinstance(value, (int, float)) else value
 
 
-def learning_context(nominal_model, sample_time=None, gains=None, task_id=None):
+def learning_context(nominal_model, sample_time=None, gains=None, task_id=None,
+                     loop_delay=None):
     """
     Describe the conditions of learning as a JSON-serialisable dict.
 
@@ -54,12 +60,14 @@ def learning_context(nominal_model, sample_time=None, gains=None, task_id=None):
         The controller's feedback; None: unknown.
     task_id : str, optional
         The task's id; None: unknown.
+    loop_delay : int, optional
+        The loop delay ``servo.delay_samples`` [samples]; None: unknown.
 
     Returns
     -------
     dict
-        ``{'model': {...}, 'servo_rate_hz': ..., 'feedback': {...}, 'task': ...}``;
-        unknown entries are left out.
+        ``{'model': {...}, 'servo_rate_hz': ..., 'feedback': {...}, 'task': ...,
+        'loop_delay': ...}``; unknown entries are left out.
 
     """
     out = {'model': {k: _plain(getattr(nominal_model, k)) for k in _MODEL_FIELDS
@@ -70,6 +78,8 @@ def learning_context(nominal_model, sample_time=None, gains=None, task_id=None):
         out['feedback'] = {k: float(v) for k, v in asdict(gains).items()}
     if task_id is not None:
         out['task'] = task_id
+    if loop_delay is not None:
+        out['loop_delay'] = int(loop_delay)
     return out
 
 
@@ -89,6 +99,13 @@ def differences(stored, current):
             return abs(a - b) <= 1e-9 * max(abs(a), abs(b))
         return a == b
 
+    def model(m):  # a stored model without a newer field had its default
+        return {**{k: v for k, v in _MODEL_DEFAULTS.items() if k not in m}, **m}
+
+    stored, current = dict(stored), dict(current)
+    for ctx in (stored, current):
+        if isinstance(ctx.get('model'), dict):
+            ctx['model'] = model(ctx['model'])
     return {k: (stored[k], current[k]) for k in DEPENDS['noilc']
             if k in stored and k in current and not same(stored[k], current[k])}
 
@@ -112,7 +129,7 @@ def _drop(learner, item):
         learner.ilc_bf = {}
 
 
-def check_learned_state(learner, sample_time=None, gains=None, task_id=None):
+def check_learned_state(learner, sample_time=None, gains=None, task_id=None, loop_delay=None):
     """
     Compare a restored state's conditions with the current ones; drop what no longer holds.
 
@@ -120,7 +137,7 @@ def check_learned_state(learner, sample_time=None, gains=None, task_id=None):
     ----------
     learner : wirebonder_ff.core.learning.FeedforwardLearner
         A learner after ``restore`` (its ``learned_under`` is the stored context).
-    sample_time, gains, task_id
+    sample_time, gains, task_id, loop_delay
         The current conditions known now (see :func:`learning_context`); those
         left None are not compared (the own nominal model always is).
 
@@ -138,7 +155,7 @@ def check_learned_state(learner, sample_time=None, gains=None, task_id=None):
     if stored is None:
         return ['the state file does not say under which servo rate, model, feedback '
                 'and task it was learned: kept unchecked']
-    current = learning_context(learner.nominal_model, sample_time, gains, task_id)
+    current = learning_context(learner.nominal_model, sample_time, gains, task_id, loop_delay)
     diffs = differences(stored, current)
     learner.learned_under = {**stored, **current}  # what is kept holds under these
     if not diffs:

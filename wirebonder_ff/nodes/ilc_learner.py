@@ -140,7 +140,7 @@ class IlcLearnerNode(Node):
             self._state_unchecked = False
             self._note_state_check(check_learned_state(
                 self.learner, self.backend.sample_time, self.backend.gains,
-                self.backend.current_task_id()))
+                self.backend.current_task_id(), getattr(self.backend, 'delay_samples', None)))
 
     def _state_report(self):
         if self._state_reported:
