@@ -11,6 +11,7 @@ from dataclasses import replace
 
 from fixtures import noise_floor, shared_learner, small_config, TWO_MOVES
 import numpy as np
+from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.nominal import NominalModel
 from wirebonder_ff.core.simulated_backend import SimulationBackend
 from wirebonder_ff.plant_variants import config_for
@@ -54,3 +55,35 @@ def test_first_trial_previews_the_drive_delay():
     late = backend.run(spec.__class__('linear', theta=spec.theta)).rms_error
     # Two samples late, the rigid-body feedforward leaves ~5 x the error (measured 5.5 x).
     assert on_time < 0.4 * late
+
+
+def _delay_2_noise_free(scaled, trials=20):
+    base = config_for('delay_2')
+    plant = dict(base['plant_simulator'], noise_std=0.0, encoder_resolution=0.0)
+    cfg = small_config(dict(base['controller']), plant, {'model.delay_samples': 2})
+    model = replace(NominalModel.from_plant_parameters(cfg.nominal_model), delay_samples=2)
+    learner = FeedforwardLearner(model)
+    if not scaled:
+        learner._drive_delay_factor = lambda *args: 1.0
+    rms = learner.run_ilc(SimulationBackend(cfg), trials)
+    return learner, rms
+
+
+def test_the_weight_ignores_the_resonance_a_drive_delay_adds():
+    learner, scaled = _delay_2_noise_free(True)
+    _, plain = _delay_2_noise_free(False)
+    solver = learner.model(*_conditions(learner))[1]
+    # wf relative to the peak of |SP_hat| without the drive delay: a ninth here.
+    assert 0.05 < solver.wf_relative / learner.wf_relative < 0.2
+    # Without noise what settles is Wf's bias (eq. 8): measured 3.5e-9 m with the weight
+    # a ninth, as on the default plant (3.3e-9 m), against 1.8e-8 m tied to the resonance.
+    assert scaled[-1] < 0.4 * plain[-1], (scaled[-1], plain[-1])
+    assert abs(scaled[-1] / scaled[-2] - 1) < 0.05 and abs(plain[-1] / plain[-2] - 1) < 0.05
+    default = FeedforwardLearner(NominalModel.from_plant_parameters(small_config().nominal_model))
+    assert default.model(*_conditions(default))[1].wf_relative == default.wf_relative
+
+
+def _conditions(learner):
+    cfg = small_config()
+    ts = cfg.plant.sample_time
+    return ts, cfg.gains, 0, cfg['controller']['servo.delay_samples']

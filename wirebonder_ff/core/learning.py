@@ -337,15 +337,42 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         return self._models[key]
 
     def model(self, sample_time, gains, end_samples=0, delay_samples=0):
-        """Return the (cached) SP_hat and NOILC solver for a controller."""
+        """
+        Return the (cached) SP_hat and NOILC solver for a controller.
+
+        The solver's weight is ``wf_relative`` relative to the peak of
+        ``|SP_hat|`` without the model's drive delay (:meth:`_drive_delay_factor`).
+        """
         sp = self.process_sensitivity(sample_time, gains, delay_samples)
         key = ('noilc', id(sp), self.wf_relative, self.we, end_samples)
         if key not in self._models:
             self._models = {k: v for k, v in self._models.items() if k[0] != 'noilc'}
-            self._models[key] = NoilcSolver(sp, self.wf_relative, self.we,
-                                            end_samples=end_samples,
+            wf = self.wf_relative * self._drive_delay_factor(sp, sample_time, gains,
+                                                             delay_samples)
+            self._models[key] = NoilcSolver(sp, wf, self.we, end_samples=end_samples,
                                             ramp_samples=min(end_samples // 2, 40))
         return sp, self._models[key]
+
+    def _drive_delay_factor(self, sp, sample_time, gains, delay_samples):
+        """
+        Return ``(peak |SP_hat| without the drive delay / peak |SP_hat|)^2`` (1 without one).
+
+        The NOILC weight ``wf = wf_relative max|SP_hat|^2`` biases the learned f
+        (eq. 8 penalises ``||f||``). A drive delay (``model.delay_samples``) raises
+        the closed loop's resonance and with it the peak of ``|SP_hat|`` (3 x for
+        two samples at the default loop: 3.9e-4 -> 1.16e-3 m/A), so a weight tied to
+        that peak grows ninefold and so does the bias (the delay_2 plant settled at
+        1.0 x the noise floor without noise). Scaling by the loop without the drive
+        delay keeps the weight what it is for the same stage and controller without
+        it (delay_2: 1.61 -> 1.23 x the floor in 10 trials; the robustness filter's
+        margin is designed for the weight used).
+        """
+        m = self.nominal_model
+        if not m.delay_samples:
+            return 1.0
+        nominal = replace(m, servo_rate_hz=1.0 / sample_time, delay_samples=0)
+        free = ProcessSensitivity.from_nominal(nominal, gains, delay_samples)
+        return min(1.0, (free.gain_scale / sp.gain_scale) ** 2)
 
     def run_ilc(self, backend, trials, progress=None, keep=False):
         """

@@ -198,8 +198,8 @@ PARAMETERS = {
         _p('model.motor_constant', 14.6, 'nominal motor constant [N/A]', 1e-3, 1e4),
         _p('model.damping', 2.5, 'nominal damping [N s/m]', 0.0, 1e4),
         _p('ilc.trials', 10, 'NOILC trials per run_ilc call', 1, 1000),
-        _p('ilc.wf_relative', 1e-6, 'robustness weight relative to we max|SP_hat|^2',
-           1e-12, 1e6),
+        _p('ilc.wf_relative', 1e-6, 'robustness weight relative to we max|SP_hat|^2 (SP_hat '
+           'without the drive delay model.delay_samples)', 1e-12, 1e6),
         _p('ilc.we', 1.0, 'error weight', 1e-12, 1e12),
         _p('ilc.max_bad_fraction', 0.01, 'trials with more rejected or lost encoder samples '
            'are not learned from (late commands are corrected for) [-]', 0.0, 1.0),
