@@ -421,10 +421,9 @@ class ServoController:
             for i in range(len(out)):
                 out[i] = self.last_command
             return
-        f, fb, u_max, last = self._f, self._feedback_term, self.u_max, len(self._f) - 1
+        f, fb, last = self._f, self._feedback_term, len(self._f) - 1
         for i in range(len(out)):
-            u = fb + f[min(k + 1 + i, last)]
-            out[i] = u_max if u > u_max else (-u_max if u < -u_max else u)
+            out[i] = self._limit(fb + f[min(k + 1 + i, last)])[0]
 
     def _limit(self, u):
         if u > self.u_max:

@@ -206,8 +206,10 @@ class ControllerNode(Node):
                           callback_group=MutuallyExclusiveCallbackGroup())
         self._command = JointState()
         self._command.name = ['x']
-        # Commands sent ahead with every command (effort[1:]), for late ones (realtime).
-        self._continuation = [0.0] * self.values['servo.continuation_samples']
+        # Commands sent ahead with every command (effort[1:]) for late ones: realtime only
+        # (the lockstep plant waits for every command, nothing is ever late).
+        ahead = self.values['servo.continuation_samples'] if self.mode == 'realtime' else 0
+        self._continuation = [0.0] * ahead
         self._monitor = [Float64(), Float64(), Float64()]
         self.scheduling = (realtime_scheduling(self, self.values['realtime_priority'])
                            if self.mode == 'realtime' else 'SCHED_OTHER (lockstep)')
