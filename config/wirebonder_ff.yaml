@@ -65,6 +65,7 @@ ilc_learner:
     ilc.robust_filter: true      # robustness filter Q from the identified FRF
     ilc.friction_model: true     # NOILC through the Coulomb friction found in trial 1
     ilc.noise_gain: true         # lower the learning gain near the trial-to-trial noise
+    ilc.saturation_model: true   # NOILC through the saturation's slope fitted to each trial
     ilc.robust_margin: 0.1
     ilc.trials: 15
     ilc.wf_relative: 1.0e-6      # wf = wf_relative * we * max|SP_hat|^2

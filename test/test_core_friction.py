@@ -13,7 +13,8 @@ import numpy as np
 from numpy.testing import assert_allclose
 from wirebonder_ff.core.config import config_from_dict
 from wirebonder_ff.core.friction import (ESTIMATE_CUTOFF, estimate_cutoff, estimate_friction,
-                                         friction_damping, FrictionEstimate, FrictionNoilc)
+                                         friction_damping, FrictionEstimate, FrictionNoilc,
+                                         REST_STEP_WEIGHT)
 from wirebonder_ff.core.noilc import NoilcSolver
 from wirebonder_ff.core.nominal import NominalModel
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
@@ -47,14 +48,38 @@ def test_time_varying_update_equals_dense_lifted_oracle():
     y = _velocity_profile(n)
     levels = np.rint(friction_damping(y, est, TS) * 32).astype(int)
     assert levels.min() == 0 and levels.max() == 32  # the model does vary
-    g = np.column_stack([fn.apply(levels, np.eye(n)[j]) for j in range(n)])
     rng = np.random.default_rng(3)
     e, f0 = 1e-6 * rng.standard_normal(n), 0.1 * rng.standard_normal(n)
     w = end_weights(n, 30, solver.end_weight, 10)
-    ref = dense_noilc(g, e + g @ f0, solver.wf, 1.0, w)
-    out = fn.update(e, f0, y, TS)
-    assert_allclose(out.f, ref, rtol=0, atol=1e-7 * np.max(np.abs(ref)))
-    assert_allclose(out.predicted_error, e - g @ (out.f - f0), atol=1e-15)
+    # The step penalty at rest, in the units of wf (relative to max|SP_hat|^2).
+    mu = REST_STEP_WEIGHT * levels / 32 * solver.wf / solver.wf_relative
+    for slope in (None, 1.0 - 0.4 * rng.random(n)):  # with the saturation's slope too
+        g = np.column_stack([fn.apply(levels, np.eye(n)[j], slope) for j in range(n)])
+        ref = dense_noilc(g, e + g @ f0, solver.wf, 1.0, w, step=(mu, f0))
+        out = fn.update(e, f0, y, TS, input_gain=slope)
+        assert_allclose(out.f, ref, rtol=0, atol=1e-7 * np.max(np.abs(ref)))
+        assert_allclose(out.predicted_error, e - g @ (out.f - f0), atol=1e-15)
+    # Without the penalty the oracle's answer is another one (the penalty does act).
+    plain = dense_noilc(g, e + g @ f0, solver.wf, 1.0, w)
+    assert np.max(np.abs(plain - out.f)) > 1e-3 * np.max(np.abs(plain))
+
+
+def test_a_constant_input_gain_is_a_weaker_motor():
+    # Closed form: the loop with the plant input scaled by s is the loop of the model
+    # with Kf scaled by s (P is linear in Kf), and the slope acts inside the loop.
+    n = 300
+    nominal, solver = _solver()
+    fn = FrictionNoilc(nominal, CONFIG.gains, 2, None, solver)
+    f = np.random.default_rng(5).standard_normal(n)
+    weak = ProcessSensitivity.from_nominal(
+        replace(nominal, motor_constant=0.6 * nominal.motor_constant), CONFIG.gains, 2)
+    levels = fn.levels(np.zeros(n), TS)
+    out = fn.apply(levels, f, np.full(n, 0.6))
+    assert_allclose(out, weak.apply(f), rtol=0, atol=1e-9 * np.max(np.abs(out)))
+    assert_allclose(fn.apply(levels, f), solver.sp.apply(f), rtol=0,
+                    atol=1e-9 * np.max(np.abs(out)))
+    # Not the open-loop scaling s SP f: the feedback makes up for part of the slope.
+    assert np.max(np.abs(out - 0.6 * solver.sp.apply(f))) > 0.05 * np.max(np.abs(out))
 
 
 def test_zero_friction_equals_the_lti_solver():

@@ -73,17 +73,23 @@ def end_weights(n, end_samples, end_weight, ramp=0):
     return w
 
 
-def dense_noilc(g, b, wf, we, w, gram=None):
+def dense_noilc(g, b, wf, we, w, gram=None, step=None):
     """
     Return ``f = (we G^T G + wf diag(w))^-1 we G^T b`` (normal equations, rescaled).
 
-    ``gram`` may pass a precomputed ``G^T G`` (the same for every weight).
+    ``gram`` may pass a precomputed ``G^T G`` (the same for every weight);
+    ``step = (mu, f_j)`` adds the penalty ``(f - f_j)^T diag(mu) (f - f_j)`` (``mu``
+    in the units of ``wf``).
     """
     scale = np.max(np.abs(g)) or 1.0  # any scale of G keeps the numbers O(1)
     gs = g / scale
     gram = gs.T @ gs if gram is None else gram / scale ** 2
     lhs = we * gram + (wf / scale ** 2) * np.diag(w)
     rhs = we * gs.T @ (b / scale)
+    if step is not None:
+        mu, f_j = (np.asarray(x, dtype=float) for x in step)
+        lhs = lhs + np.diag(mu) / scale ** 2
+        rhs = rhs + mu * f_j / scale ** 2
     return np.linalg.solve(lhs, rhs)
 
 

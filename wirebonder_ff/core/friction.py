@@ -23,11 +23,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.signal import butter, filtfilt
 
+from .feedback import pid_transfer_function
 from .noilc import NoilcSolution
-from .sensitivity import ProcessSensitivity
+from .sensitivity import closed_loop_process_sensitivity, delayed_input
 
 __all__ = ['FrictionEstimate', 'estimate_friction', 'friction_damping', 'FrictionNoilc',
-           'ltv_tracking',
+           'ltv_tracking', 'closed_loop_input_parts', 'REST_STEP_WEIGHT',
            'SIGNIFICANT_FRACTION', 'ESTIMATE_CUTOFF', 'MODE_MARGIN', 'estimate_cutoff']
 
 #: The friction model is used when F_c / Kf exceeds this fraction of the peak |command|.
@@ -44,6 +45,15 @@ _SMALL_COMMAND = 0.3
 ESTIMATE_CUTOFF = 0.6
 #: The cut-off is at most this fraction of the lowest identified flexible mode.
 MODE_MARGIN = 0.5
+#: Weight of the step ``(f - f_j)^2`` at a sample where the trial was at rest (times
+#: its ``sech^2`` level), relative to ``max|SP_hat|^2`` like ``ilc.wf_relative``: a
+#: trust region. At rest the linearised friction is a damping of ``F_c / v_s``, and the
+#: model says a current there barely moves the stage, so NOILC put up to 16 A into
+#: the rest before the first move (friction 5 %); the stage breaks away at ``F_c / Kf``
+#: and the next trial's start was 30 x worse. 3e-5: friction 5 % 1.26-1.51 x the floor
+#: in 10 trials over five noise seeds (1.5-26 x without it); 1e-4 1.5-1.7 x, 3e-4 and
+#: more stall at rest (5-200 x), 1e-5 1.3-1.4 x (scripts/plant_study.py --seeds).
+REST_STEP_WEIGHT = 3e-5
 _LEVELS = 32  # sech^2 levels of the damping (closed loops precomputed per level)
 
 
@@ -182,6 +192,11 @@ class FrictionNoilc:
     """
     NOILC through the nominal model with the friction damping along the last trial.
 
+    Optionally also through the saturation's slope along the trial
+    (:mod:`.saturation_slope`): the closed loop is affine in the slope ``s_k`` of
+    the plant input, ``A_k = A0 + s_k A1``, ``B_k = s_k B``, so one pair of
+    matrices per damping level serves every slope.
+
     Parameters
     ----------
     nominal : wirebonder_ff.core.nominal.NominalModel
@@ -190,8 +205,8 @@ class FrictionNoilc:
         Feedback gains.
     delay_samples : int
         Loop delay d.
-    estimate : FrictionEstimate
-        The friction (significant).
+    estimate : FrictionEstimate or None
+        The friction (significant); None: no friction (the slope alone).
     solver : wirebonder_ff.core.noilc.NoilcSolver
         The LTI solver whose weights (wf_relative, end window) are used.
 
@@ -200,12 +215,17 @@ class FrictionNoilc:
     def __init__(self, nominal, gains, delay_samples, estimate, solver):
         self.estimate = estimate
         self.solver = solver
-        c_rest = nominal.motor_constant * estimate.coulomb_over_kf / estimate.smoothing_velocity
-        self._a = []
-        for q in np.linspace(0.0, 1.0, _LEVELS + 1):
+        c_rest = 0.0 if estimate is None else \
+            nominal.motor_constant * estimate.coulomb_over_kf / estimate.smoothing_velocity
+        self._n_levels = _LEVELS if estimate is not None else 0
+        self._rest_weight = REST_STEP_WEIGHT if c_rest > 0.0 else 0.0
+        self._a, self._a1 = [], []
+        for q in np.linspace(0.0, 1.0, self._n_levels + 1):
             m = replace(nominal, damping=nominal.damping + q * c_rest)
-            sp = ProcessSensitivity.from_nominal(m, gains, delay_samples)
-            self._a.append(np.asarray(sp.a, dtype=float))
+            a, a0 = closed_loop_input_parts(m, gains, delay_samples)
+            self._a.append(a)
+            self._a1.append(a - a0)
+        self._a, self._a1 = np.array(self._a), np.array(self._a1)
         sp0 = solver.sp
         self._b = np.asarray(sp0.b, dtype=float).reshape(-1)
         self._c = np.asarray(sp0.c, dtype=float).reshape(-1) / solver._sigma
@@ -223,16 +243,33 @@ class FrictionNoilc:
                 w[n - e:n - e + ramp] = s.end_weight ** (np.arange(1, ramp + 1) / ramp)
         return s.wf_relative * w
 
-    def apply(self, levels, f):
+    def _sequence(self, levels, input_gain):
+        """Return the state matrices per sample and the input gains (None: 1)."""
+        if input_gain is None:
+            return self._a, levels, None
+        s = np.asarray(input_gain, dtype=float)
+        return (self._a[levels] + (s - 1.0)[:, None, None] * self._a1[levels],
+                np.arange(s.size), s)
+
+    def apply(self, levels, f, input_gain=None):
         """Return ``SP_k f`` (zero initial state) [m] for the level index per sample."""
-        x = np.zeros(self._b.size)
+        a_seq, index, s = self._sequence(levels, input_gain)
+        b = self._b
+        x = np.zeros(b.size)
         out = np.empty(len(f))
         for k, fk in enumerate(f):
             out[k] = self._c @ x + self._d * fk
-            x = self._a[levels[k]] @ x + self._b * fk
+            x = a_seq[index[k]] @ x + (b if s is None else s[k] * b) * fk
         return out * self._sigma
 
-    def update(self, error, feedforward, y, sample_time):
+    def levels(self, y, sample_time):
+        """Return the damping level index per sample of a trial (0 without friction)."""
+        if self.estimate is None:
+            return np.zeros(len(y), dtype=int)
+        q = friction_damping(y, self.estimate, sample_time)
+        return np.rint(q * _LEVELS).astype(int)
+
+    def update(self, error, feedforward, y, sample_time, input_gain=None):
         """
         One NOILC update through the time-varying model.
 
@@ -242,6 +279,8 @@ class FrictionNoilc:
             e_j [m], f_j [A] and the encoder reading [m] of the trial.
         sample_time : float
             Ts [s].
+        input_gain : numpy.ndarray, optional
+            The saturation's slope at every sample [-] (None: 1).
 
         Returns
         -------
@@ -250,16 +289,57 @@ class FrictionNoilc:
 
         """
         f_j = np.asarray(feedforward, dtype=float)
-        q = friction_damping(y, self.estimate, sample_time)
-        levels = np.rint(q * _LEVELS).astype(int)
-        target = (np.asarray(error, dtype=float) + self.apply(levels, f_j)) / self._sigma
-        f = ltv_tracking(self._a, levels, self._b, self._c, self._d, target,
-                         self._weights(f_j.size))
-        predicted = error - self.apply(levels, f - f_j)
+        levels = self.levels(y, sample_time)
+        target = (np.asarray(error, dtype=float) + self.apply(levels, f_j, input_gain)) / \
+            self._sigma
+        a_seq, index, s = self._sequence(levels, input_gain)
+        lam = self._weights(f_j.size)
+        if not self._rest_weight:
+            f = ltv_tracking(a_seq, index, self._b, self._c, self._d, target, lam,
+                             input_gain=s)
+        else:
+            # The step penalty at rest: min ||t - J f||^2 + lam f^2 + mu (f - f_j)^2 is
+            # min ||(t - J c) - J g||^2 + (lam + mu) g^2 with f = c + g,
+            # c = mu f_j / (lam + mu).
+            mu = self._rest_weight * levels / _LEVELS
+            centre = mu * f_j / (lam + mu)
+            target = target - self.apply(levels, centre, input_gain) / self._sigma
+            f = centre + ltv_tracking(a_seq, index, self._b, self._c, self._d, target,
+                                      lam + mu, input_gain=s)
+        predicted = error - self.apply(levels, f - f_j, input_gain)
         return NoilcSolution(f=f, predicted_error=predicted, transient=f.size)
 
 
-def ltv_tracking(a_levels, levels, b, c, d, target, lam):
+def closed_loop_input_parts(nominal, gains, delay_samples):
+    """
+    Return the closed loop's state matrix with the plant input on and off.
+
+    Parameters
+    ----------
+    nominal : wirebonder_ff.core.nominal.NominalModel
+        The model (servo rate set).
+    gains : wirebonder_ff.core.feedback.PidGains
+        Feedback gains.
+    delay_samples : int
+        Loop delay d.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        ``(A, A0)``: A of :meth:`ProcessSensitivity.from_nominal` and the same loop
+        with the plant's input matrix zero; a gain s on the plant input makes it
+        ``A0 + s (A - A0)``.
+
+    """
+    ts = nominal.sample_time
+    ap, bp, cp, dp = delayed_input(nominal.discrete(), delay_samples)
+    controller = pid_transfer_function(gains, ts)
+    a = closed_loop_process_sensitivity((ap, bp, cp, dp), controller)[0]
+    a0 = closed_loop_process_sensitivity((ap, np.zeros_like(bp), cp, dp), controller)[0]
+    return a, a0
+
+
+def ltv_tracking(a_levels, levels, b, c, d, target, lam, input_gain=None):
     """
     Solve time-varying finite-horizon LQ tracking by Riccati and costate sweeps, O(N).
 
@@ -280,6 +360,8 @@ def ltv_tracking(a_levels, levels, b, c, d, target, lam):
         Target output, shape ``(N,)``.
     lam : numpy.ndarray
         Input weight per sample, shape ``(N,)``.
+    input_gain : numpy.ndarray, optional
+        ``s_k``: the input vector at sample k is ``s_k B`` (None: B).
 
     Returns
     -------
@@ -288,6 +370,7 @@ def ltv_tracking(a_levels, levels, b, c, d, target, lam):
 
     """
     n_samples, n = target.size, b.size
+    b0 = b
     gains = np.empty((n_samples, n))
     offsets = np.empty(n_samples)
     p = np.zeros((n, n))
@@ -295,6 +378,7 @@ def ltv_tracking(a_levels, levels, b, c, d, target, lam):
     qcc = np.outer(c, c)
     for k in range(n_samples - 1, -1, -1):
         a = a_levels[levels[k]]
+        b = b0 if input_gain is None else input_gain[k] * b0
         pb = p @ b
         r = d * d + lam[k] + b @ pb
         kk = (pb @ a + d * c) / r
@@ -307,5 +391,5 @@ def ltv_tracking(a_levels, levels, b, c, d, target, lam):
     x = np.zeros(n)
     for k in range(n_samples):
         f[k] = offsets[k] - gains[k] @ x
-        x = a_levels[levels[k]] @ x + b * f[k]
+        x = a_levels[levels[k]] @ x + (b0 if input_gain is None else input_gain[k] * b0) * f[k]
     return f

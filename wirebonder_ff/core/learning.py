@@ -39,6 +39,7 @@ from .learning_machine import LearningError, MachineSteps
 from .model_specs import restore_models
 from .noilc import NoilcSolver
 from .nominal import NominalModel
+from .saturation_slope import estimate_slope
 from .sensitivity import ProcessSensitivity
 from .state_context import learning_context
 from .wiener import WienerFit
@@ -53,7 +54,7 @@ _PARAMETERS = {'wf_relative': 'ilc.wf_relative', 'we': 'ilc.we',
                'initial': 'ilc.initial',
                'robust_filter': 'ilc.robust_filter', 'robust_margin': 'ilc.robust_margin',
                'robust_k_std': 'ilc.robust_k_std', 'friction_model': 'ilc.friction_model',
-               'noise_gain': 'ilc.noise_gain'}
+               'noise_gain': 'ilc.noise_gain', 'saturation_model': 'ilc.saturation_model'}
 
 
 #: Relative uncertainty of the late-command correction (the model error of SP_hat) [-].
@@ -141,6 +142,9 @@ class FeedforwardLearner(MachineSteps, FitSteps):
     noise_gain : bool
         Lower the learning gain once the error is near the trial-to-trial noise
         that SP_hat cannot predict (:meth:`_noise_gain`).
+    saturation_model : bool
+        Learn through the saturation's slope fitted to every trial
+        (:mod:`.saturation_slope`) when it departs from 1.
 
     """
 
@@ -148,7 +152,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
                  ilc_bf_w_relative=1e-8, max_bad_fraction=0.01, divergence_factor=2.0,
                  max_rollbacks=3, candidates=None, initial='nominal', robust_filter=True,
                  robust_margin=0.1, robust_k_std=3.0, identify_settings=None,
-                 friction_model=True, noise_gain=True):
+                 friction_model=True, noise_gain=True, saturation_model=True):
         self.candidates = tuple(DEFAULT_CANDIDATES if candidates is None else candidates)
         if not isinstance(nominal_model, NominalModel):
             nominal_model = NominalModel.from_plant_parameters(nominal_model)
@@ -159,6 +163,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         self.robust_filter = bool(robust_filter)
         self.friction_model = bool(friction_model)
         self.noise_gain = bool(noise_gain)
+        self.saturation_model = bool(saturation_model)
         self.friction = None  # FrictionEstimate of the last run_ilc (diagnostics)
         self.robust_margin = float(robust_margin)
         self.robust_k_std = float(robust_k_std)
@@ -239,6 +244,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         self.learned_under = None  # servo rate, model, feedback of the learning (a dict)
         self.learning_gains = []  # the learning gain of every update of the last run_ilc
         self.noise_rms = None  # its estimate of the trial-to-trial noise rms [m], or None
+        self.slope = None  # SlopeEstimate of the last learned trial, or None
 
     def _learning_under(self, backend_sample_time, gains, loop_delay=None):
         delay = self.delay_samples if loop_delay is None else loop_delay
@@ -418,7 +424,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
                         prior=list(self.noilc_rms) if keep else [], keep=keep,
                         progress=progress, gains=backend.gains)
         self.events = []
-        self.learning_gains, self.noise_rms = run.gains_used, None
+        self.learning_gains, self.noise_rms, self.slope = run.gains_used, None, None
         self._design_robustness(run, backend.gains)
         for j in range(int(trials)):
             self._noilc_trial(backend, run, j)
@@ -489,8 +495,11 @@ class FeedforwardLearner(MachineSteps, FitSteps):
                 innovation = innovation - (float(innovation @ change) / cc) * change
             run.noise_ms = min(run.noise_ms, 0.5 * float(np.mean(innovation ** 2)))
         friction = self._friction_solver(run, rec)
+        slope = self._input_gain(run, rec)
+        if slope is not None and friction is None:
+            friction = self._ltv_solver(run, None)
         step = run.solver.update(error, rec.f) if friction is None else \
-            friction.update(error, rec.f, rec.y, run.sp.sample_time)
+            friction.update(error, rec.f, rec.y, run.sp.sample_time, input_gain=slope)
         filtered = self._filtered(run, step.f)
         gain = self._noise_gain(run, error)
         run.last_error = error
@@ -545,11 +554,38 @@ class FeedforwardLearner(MachineSteps, FitSteps):
                     'it (time-varying model)')
         if not run.friction.significant:
             return None
-        if run.friction_solver is None or run.friction_solver.solver is not run.solver:
+        return self._ltv_solver(run, run.friction)
+
+    def _ltv_solver(self, run, friction):
+        """Return the (cached) time-varying NOILC update of the call, for ``friction``."""
+        cached = run.friction_solver
+        if cached is None or cached.solver is not run.solver or cached.estimate is not friction:
             nominal = replace(self.nominal_model, servo_rate_hz=1.0 / run.sp.sample_time)
             run.friction_solver = FrictionNoilc(nominal, run.gains, self.delay_samples,
-                                                run.friction, run.solver)
+                                                friction, run.solver)
         return run.friction_solver
+
+    def _input_gain(self, run, rec):
+        """
+        Return the saturation's slope along the trial (:mod:`.saturation_slope`), or None.
+
+        Estimated from every learned trial; None with ``saturation_model`` off, when
+        the fit fails, or when the least slope of the trial is not significant.
+        """
+        if not self.saturation_model:
+            return None
+        model = self.nominal_model
+        friction = run.friction if run.friction is not None and run.friction.significant \
+            else None
+        estimate = estimate_slope(
+            rec.y, rec.u_applied, run.sp.sample_time, self.delay_samples + model.delay_samples,
+            estimate_cutoff(run.sp.sample_time, model.flex_frequency_hz), model.mass_over_kf,
+            model.damping_over_kf,
+            friction.smoothing_velocity if friction is not None else 1e-3)
+        self.slope = estimate  # the run_ilc reply's saturation_slope (no event: routine)
+        if estimate is None or not estimate.significant:
+            return None
+        return estimate.slope(rec.u_applied)
 
     def _record_rms(self, run, rms):
         run.rms.append(rms)
