@@ -13,9 +13,14 @@ identified m/Kf and flexible-mode errors and the robustness margin of NOILC.
 
     python scripts/plant_study.py [--only NAME ...] [--trials N] [--error-limit M]
                                   [--config FILE] [--json OUT] [--no-identify]
+                                  [--seeds S [S ...]]
+
+With ``--seeds`` every variant runs once per encoder-noise seed (``seed`` of the
+plant simulator; default the config's) and the rows are named ``NAME@seed``.
 """
 
 import argparse
+from dataclasses import replace
 import json
 import math
 from pathlib import Path
@@ -52,9 +57,11 @@ def _identify(driver, config, row):
                                        p.flex_frequency_hz) if found else math.inf)
 
 
-def study(v, base, trials, error_limit, identify=True):
+def study(v, base, trials, error_limit, identify=True, seed=None):
     """Run the identification, NOILC and the fit on one variant; return a row dict."""
     controller = {} if error_limit is None else {'error_limit': error_limit}
+    if seed is not None:
+        v = replace(v, name=f'{v.name}@{seed}', plant={**v.plant, 'seed': int(seed)})
     config = config_for(v, base, controller)
     trials = trials or config['ilc_learner']['ilc.trials']
     driver = OfflineDriver(config)
@@ -166,6 +173,8 @@ def main(argv=None):
     parser.add_argument('--json', type=Path, default=None, help='also write the rows here')
     parser.add_argument('--no-identify', dest='identify', action='store_false',
                         help='keep the configured nominal model (no excitation trials)')
+    parser.add_argument('--seeds', nargs='+', type=int, default=[None], metavar='S',
+                        help='encoder-noise seeds: one row per variant and seed')
     args = parser.parse_args(argv)
     base = None
     if args.config is not None:
@@ -177,7 +186,8 @@ def main(argv=None):
     rows = []
     for v in chosen:
         print(f'{v.name}: {v.description}', file=sys.stderr, flush=True)
-        rows.append(study(v, base, args.trials, args.error_limit, args.identify))
+        for seed in args.seeds:
+            rows.append(study(v, base, args.trials, args.error_limit, args.identify, seed))
     print_table(rows)
     if args.json is not None:
         args.json.write_text(json.dumps(rows, indent=1) + '\n', encoding='utf-8')

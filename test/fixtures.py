@@ -71,7 +71,7 @@ def shared_learner(nominal_model, wf_relative=1e-6, **kwargs):
     learner = _LEARNERS[key]
     learner.reset()
     defaults = {'divergence_factor': 2.0, 'max_rollbacks': 3, 'initial': 'nominal',
-                'noise_gain': True}
+                'noise_gain': True, 'saturation_model': True}
     for name, value in {**defaults, **kwargs}.items():
         setattr(learner, name, value)
     return learner
@@ -79,7 +79,7 @@ def shared_learner(nominal_model, wf_relative=1e-6, **kwargs):
 
 def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
                   mass_error=None, error_limit=2e-3, trials=10, fit=True, guard=True,
-                  delay_samples=None, initial='nominal'):
+                  delay_samples=None, initial='nominal', saturation_model=True):
     """
     NOILC (and the Wiener fit) on the two-move task for one variation of the plant.
 
@@ -104,6 +104,8 @@ def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
         The loop delay ``servo.delay_samples``; None keeps the default.
     initial : str
         ``ilc.initial`` of the learner: ``nominal`` or ``zero`` (feedback only).
+    saturation_model : bool
+        ``ilc.saturation_model`` of the learner (NOILC through the fitted slope).
 
     Returns
     -------
@@ -127,6 +129,7 @@ def learning_case(mass=1.0, motor_constant=1.0, i_max=10.0, noise_std=2e-8,
                        learner_params)
     backend = SimulationBackend(cfg)
     learner = shared_learner(cfg.nominal_model, initial=initial,
+                             saturation_model=saturation_model,
                              **({} if guard else {'divergence_factor': math.inf}))
     last = {}
     rms = learner.run_ilc(backend, trials, progress=lambda j, rec: last.update(rec=rec))

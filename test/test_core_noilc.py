@@ -271,7 +271,9 @@ def test_noilc_without_noise_keeps_decreasing():
     # Every trial improves by a large factor until the deterministic limit (the
     # wf bias and the 3 % model error) of a few nanometres is reached ...
     fast = rms > 1e-8
-    assert fast[:4].all()   # from the nominal feedforward (ilc.initial): 4 fast trials
+    # From the nominal feedforward (ilc.initial): 3 fast trials through the saturation's
+    # slope (ilc.saturation_model), 4 through the linear SP_hat.
+    assert fast[:3].all()
     ratios = rms[1:] / rms[:-1]
     assert np.all(ratios[fast[1:]] < 0.2)
     # ... where it stays: no trial-to-trial growth of the error.

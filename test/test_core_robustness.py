@@ -9,13 +9,16 @@ the fit recovers phi within 3 % and theta2 within 1 %. Measured limits (see the
 cases below):
 
 - deep saturation (peak x / i_max >~ 0.7): the linear model overestimates the
-  local gain (1 - depth^2) and NOILC slows down: it needs 10-30 trials; the fit
-  is still accurate. When the required current exceeds what g(u_max) can give,
+  local gain (1 - depth^2) and plain NOILC slows down: it needs 10-30 trials; the
+  fit is still accurate. NOILC through the slope fitted to every trial
+  (``ilc.saturation_model``, default) needs 5 at depth 0.8. When the required
+  current exceeds what g(u_max) can give,
   NOILC cannot converge and the fit is biased.
 - negligible saturation (peak x / i_max < ~0.01): phi is unidentifiable (large
   std, the fit returns an effectively linear h); theta2 is still exact.
-- nominal mass error beyond about +-20 %: NOILC (wf_relative 1e-6) needs 12+
-  trials, with a transient rms growth on the way.
+- nominal mass error beyond about +-20 %: plain NOILC (wf_relative 1e-6) needs 12+
+  trials from feedback only, with a transient rms growth on the way (9 through the
+  slope at -30 %).
 - the feedback-only first trial exceeds the default 2 mm error limit when the
   stage needs more than ~0.7 of i_max: the learner refuses to start.
 
@@ -94,14 +97,19 @@ def test_linear_fit_absorbs_the_saturation_into_theta2():
     assert lin[-1] > 1.05
 
 
-def test_deep_saturation_slows_noilc_but_the_fit_holds():
+def test_deep_saturation_slows_plain_noilc_but_the_fit_holds():
     """Peak x / i_max = 0.8: local plant gain 1 - 0.8^2 = 0.36 of the model's."""
+    plain = cached({'i_max': 6.1, 'error_limit': WIDE_LIMIT, 'guard': False, 'trials': 20,
+                    'saturation_model': False})
+    assert plain['depth'] == pytest.approx(0.8, abs=0.03)
+    assert min(plain['ratio'][:10]) > 1.5    # the 10-trial bound does not hold here ...
+    assert min(plain['ratio']) <= 1.5        # ... but NOILC converges (13 trials measured)
+    # NOILC through the fitted slope (ilc.saturation_model, default) meets it in 5.
     out = cached({'i_max': 6.1, 'error_limit': WIDE_LIMIT, 'guard': False, 'trials': 20})
-    assert out['depth'] == pytest.approx(0.8, abs=0.03)
-    assert min(out['ratio'][:10]) > 1.5    # the 10-trial bound does not hold here ...
-    assert min(out['ratio']) <= 1.5        # ... but NOILC converges (13 trials measured)
-    assert out['phi'] == pytest.approx(1.0, abs=0.03)
-    assert out['theta2'] == pytest.approx(1.0, abs=0.01)
+    assert min(out['ratio'][:5]) <= 1.5 < min(plain['ratio'][:10])
+    for res in (plain, out):
+        assert res['phi'] == pytest.approx(1.0, abs=0.03)
+        assert res['theta2'] == pytest.approx(1.0, abs=0.01)
 
 
 def test_infeasible_saturation_stalls_noilc_and_biases_the_fit():
@@ -141,11 +149,16 @@ def test_feedback_only_first_trial_beyond_the_error_limit_is_refused():
 @pytest.mark.parametrize('mass_error', [-0.3])
 def test_large_model_error_slows_noilc(mass_error):
     # From feedback only (from the nominal feedforward it reaches the floor in 10).
+    plain = cached({'mass_error': mass_error, 'guard': False, 'trials': 15, 'initial': 'zero',
+                    'saturation_model': False})
+    assert min(plain['ratio'][:10]) > 1.5
+    assert min(plain['ratio']) <= 1.5         # 12 trials measured
+    # Through the saturation's slope (depth 0.49) 9 trials (1.43 x).
     out = cached({'mass_error': mass_error, 'guard': False, 'trials': 15, 'initial': 'zero'})
-    assert min(out['ratio'][:10]) > 1.5
-    assert min(out['ratio']) <= 1.5         # 12 trials measured
-    assert out['phi'] == pytest.approx(1.0, abs=0.03)
-    assert out['theta2'] == pytest.approx(1.0, abs=0.01)
+    assert min(out['ratio']) <= 1.5
+    for res in (plain, out):
+        assert res['phi'] == pytest.approx(1.0, abs=0.03)
+        assert res['theta2'] == pytest.approx(1.0, abs=0.01)
 
 
 def test_divergence_guard_lets_a_converging_noilc_finish():

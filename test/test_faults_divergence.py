@@ -25,7 +25,8 @@ and a model far too light converges in the low band, then lets the error creep b
 Through the nodes (lockstep, three processes) the 0.1 x case gives the same trials,
 events and learned f as the core.
 
-These figures are plain NOILC's: ``ilc.noise_gain`` is off here. With it on, what the
+These figures are plain NOILC's: ``ilc.noise_gain`` and ``ilc.saturation_model`` are off
+here. With it on, what the
 wrong SP_hat does not predict counts as noise and lowers the learning gain once the
 error stops falling, which slows the divergence (4 x with the guard: rolled back twice
 and kept the best f instead of stopping after three rollbacks).
@@ -50,6 +51,9 @@ TRUE_MASS = 0.9
 #: Plain NOILC: what a wrong SP_hat fails to predict also lowers the noise-aware gain
 #: (ilc.noise_gain), which slows the divergence the guard is tested against.
 NOISE_GAIN = False
+#: Plain NOILC through the linear SP_hat: the saturation's slope (ilc.saturation_model)
+#: changes the trials at which the divergence shows (the figures above are without it).
+SATURATION_MODEL = False
 NOMINAL_MASS = 0.93  # the default nominal model (+3 %)
 
 
@@ -59,7 +63,8 @@ def _data(mass_factor, trials=10, error_limit=None):
     return config_dict(plant=loop, controller=controller,
                        learner={'model.mass': NOMINAL_MASS * mass_factor,
                                 'ilc.trials': trials, 'ilc.initial': 'zero',
-                                'ilc.noise_gain': NOISE_GAIN})
+                                'ilc.noise_gain': NOISE_GAIN,
+                                'ilc.saturation_model': SATURATION_MODEL})
 
 
 def _learner(config, guard=True):

@@ -226,7 +226,7 @@ PARAMETERS = {
         _p('ilc.noise_gain', True, 'lower the NOILC learning gain to 1 - sigma^2 / ms(e) once '
            'the error stops falling, sigma the trial-to-trial noise SP_hat did not predict '
            '(less noise learned into f)'),
-        _p('ilc.saturation_model', True, 'fit the saturation\'s slope to every NOILC trial '
+        _p('ilc.saturation_model', True, "fit the saturation's slope to every NOILC trial "
            '(force balance) and, where it departs from 1, learn through the closed loop with '
            'that slope at each sample (time-varying)'),
         _p('ilc.robust_margin', 0.1, 'required robust convergence margin 1 - max(abs(Q) rho_wc) '
