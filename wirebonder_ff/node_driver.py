@@ -149,7 +149,9 @@ class NodeSetDriver:
         records = [r for r in self._records if r.meta.get('feedforward') in ('none', 'ilc')]
         last = records[-1]
         return {'rms_error': info['rms_error'], 'records': records,
-                'feedforward': last.f.copy(), 'reference': last.r.copy()}
+                'feedforward': last.f.copy(), 'reference': last.r.copy(),
+                'saturation_slope': info.get('saturation_slope'),
+                'friction': info.get('friction')}
 
     def fit(self):
         """Fit through ``/ilc_learner/fit_wiener``."""

@@ -56,7 +56,8 @@ class OfflineDriver:
         rms = self.learner.run_ilc(self.backend, trials, progress=on_trial)
         return {'rms_error': [float(v) for v in rms], 'records': records,
                 'feedforward': self.learner.feedforward.copy(),
-                'reference': self.learner.reference.copy()}
+                'reference': self.learner.reference.copy(),
+                **self.learner.learning_models()}
 
     def fit(self):
         """Fit the Wiener and the linear feedforward on the last NOILC result."""

@@ -340,6 +340,8 @@ def run_experiment(config, driver, progress=print, config_path=None):
     floor = noise_floor_rms(config, len(noilc['reference']))
     results['noilc'] = _noilc_summary(noilc['rms_error'], floor)
     results['noilc']['servo'] = servo_counts(noilc.get('records', []))  # late/lost per trial
+    for name in ('saturation_slope', 'friction'):  # what NOILC learned through
+        results['noilc'][name] = noilc.get(name)
     progress(f'      noise floor {floor:.3e} m, last trial {noilc["rms_error"][-1]:.3e} m')
     progress('[2/6] control-relevant fit (Wiener and linear)')
     fits = driver.fit()

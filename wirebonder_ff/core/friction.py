@@ -253,7 +253,10 @@ class FrictionNoilc:
 
     def apply(self, levels, f, input_gain=None):
         """Return ``SP_k f`` (zero initial state) [m] for the level index per sample."""
-        a_seq, index, s = self._sequence(levels, input_gain)
+        return self._apply(self._sequence(levels, input_gain), f)
+
+    def _apply(self, sequence, f):
+        a_seq, index, s = sequence
         b = self._b
         x = np.zeros(b.size)
         out = np.empty(len(f))
@@ -290,9 +293,9 @@ class FrictionNoilc:
         """
         f_j = np.asarray(feedforward, dtype=float)
         levels = self.levels(y, sample_time)
-        target = (np.asarray(error, dtype=float) + self.apply(levels, f_j, input_gain)) / \
-            self._sigma
-        a_seq, index, s = self._sequence(levels, input_gain)
+        sequence = self._sequence(levels, input_gain)  # built once: N x n x n with a slope
+        a_seq, index, s = sequence
+        target = (np.asarray(error, dtype=float) + self._apply(sequence, f_j)) / self._sigma
         lam = self._weights(f_j.size)
         if not self._rest_weight:
             f = ltv_tracking(a_seq, index, self._b, self._c, self._d, target, lam,
@@ -303,10 +306,10 @@ class FrictionNoilc:
             # c = mu f_j / (lam + mu).
             mu = self._rest_weight * levels / _LEVELS
             centre = mu * f_j / (lam + mu)
-            target = target - self.apply(levels, centre, input_gain) / self._sigma
+            target = target - self._apply(sequence, centre) / self._sigma
             f = centre + ltv_tracking(a_seq, index, self._b, self._c, self._d, target,
                                       lam + mu, input_gain=s)
-        predicted = error - self.apply(levels, f - f_j, input_gain)
+        predicted = error - self._apply(sequence, f - f_j)
         return NoilcSolution(f=f, predicted_error=predicted, transient=f.size)
 
 

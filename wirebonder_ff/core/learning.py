@@ -425,6 +425,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
                         progress=progress, gains=backend.gains)
         self.events = []
         self.learning_gains, self.noise_rms, self.slope = run.gains_used, None, None
+        self.friction = None
         self._design_robustness(run, backend.gains)
         for j in range(int(trials)):
             self._noilc_trial(backend, run, j)
@@ -586,6 +587,20 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         if estimate is None or not estimate.significant:
             return None
         return estimate.slope(rec.u_applied)
+
+    def learning_models(self):
+        """
+        Return what the last run_ilc learned through, as plain values.
+
+        Returns
+        -------
+        dict
+            ``saturation_slope`` (:meth:`SlopeEstimate.as_dict` of the last learned
+            trial) and ``friction`` (:meth:`FrictionEstimate.as_dict`), each None when
+            off or not estimated.
+        """
+        return {'saturation_slope': None if self.slope is None else self.slope.as_dict(),
+                'friction': None if self.friction is None else self.friction.as_dict()}
 
     def _record_rms(self, run, rms):
         run.rms.append(rms)

@@ -218,8 +218,7 @@ class IlcLearnerNode(Node):
                 'learning_gain': [round(g, 4) for g in self.learner.learning_gains],
                 'noise_rms': (None if self.learner.noise_rms is None
                               else float(f'{self.learner.noise_rms:.4g}')),
-                'saturation_slope': (None if self.learner.slope is None
-                                     else self.learner.slope.as_dict())}
+                **self.learner.learning_models()}
 
     def _fit_wiener(self):
         if self.learner.feedforward is None:
