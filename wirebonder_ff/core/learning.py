@@ -598,6 +598,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
             ``saturation_slope`` (:meth:`SlopeEstimate.as_dict` of the last learned
             trial) and ``friction`` (:meth:`FrictionEstimate.as_dict`), each None when
             off or not estimated.
+
         """
         return {'saturation_slope': None if self.slope is None else self.slope.as_dict(),
                 'friction': None if self.friction is None else self.friction.as_dict()}
