@@ -6,6 +6,7 @@ flexible mode at 300-800 Hz with damping 0.01-0.05, noise at the default 20 nm.
 The identifier sees only the records (r, y, e, f, u) and the configured Kf.
 """
 
+import copy
 from dataclasses import replace
 import functools
 import math
@@ -226,6 +227,45 @@ def test_late_commands_with_a_model_far_off_are_refused():
     model = nominal_model_from(node_defaults('ilc_learner'), 1.0 / TS)
     with pytest.raises(IdentificationError, match='came late'):
         run_identification(backend, settings, model)
+
+
+class StallingBackend(LateBackend):
+    """On time, except that the first ``stalls`` excitation trials abort half-way."""
+
+    def __init__(self, stalls, late_in_abort):
+        super().__init__(PLANTS['rigid'], 0.0)
+        self.stalls, self.late_in_abort, self.calls = stalls, late_in_abort, 0
+
+    def run_excitation(self, r, f):
+        self.calls += 1
+        if self.calls > self.stalls:
+            return super().run_excitation(r, f)
+        # The controller homes after an abort: the next run starts where this one did.
+        before = copy.deepcopy((self.plant, self.servo, self.line))
+        rec = super().run_excitation(r, f)
+        self.plant, self.servo, self.line = before
+        # What a stall of the realtime loop leaves: late commands, then the error limit.
+        sig = rec.signals[:, :rec.signals.shape[1] // 2].copy()
+        if self.late_in_abort:
+            sig[5, -40:] = sig[5, -41]
+        return TrialRecord(sig, dict(rec.meta, aborted=True,
+                                     abort_reason='tracking error beyond error_limit'))
+
+
+def test_an_excitation_aborted_by_late_commands_runs_again():
+    settings = identify_settings(node_defaults('ilc_learner'))
+    model = nominal_model_from(node_defaults('ilc_learner'), 1.0 / TS)
+    backend = StallingBackend(stalls=2, late_in_abort=True)
+    res = run_identification(backend, settings, model)
+    plant = backend.plant.params
+    assert backend.calls == 4  # two excitation trials, the first one run three times
+    assert res.mass_over_kf == pytest.approx(plant.mass / plant.motor_constant, rel=0.02)
+    # Three stalls in a row (two runs again) and an abort without late commands (the
+    # excitation's own) are refused as before.
+    for backend in (StallingBackend(stalls=3, late_in_abort=True),
+                    StallingBackend(stalls=1, late_in_abort=False)):
+        with pytest.raises(IdentificationError, match='aborted'):
+            run_identification(backend, settings, model)
 
 
 def test_lost_samples_are_bridged_up_to_a_limit():

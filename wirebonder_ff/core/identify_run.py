@@ -39,6 +39,9 @@ equivalent (:func:`~.correction.on_time_record`: ``e + SP_hat delta``, ``u + C
 SP_hat delta``) is estimated instead, first with the current nominal model, then
 again with the model that pass identified (the residual is the model error
 times the perturbation's response).
+
+An excitation trial that aborted with late commands in it (the loop stalled, not
+the excitation) runs again, up to :data:`EXCITATION_RETRIES` times.
 """
 
 from dataclasses import replace
@@ -189,6 +192,12 @@ def run_identification(backend, settings, model, gains=None, progress=None):
     records = []
     for j, plan in enumerate(plans):
         rec = backend.run_excitation(plan.r, plan.f)
+        for _ in range(EXCITATION_RETRIES):
+            if not _aborted_late(rec):
+                break
+            # The wall clock stalled the loop (the aborted record has late commands): the
+            # controller homes and the same excitation runs again.
+            rec = backend.run_excitation(plan.r, plan.f)
         records.append(rec)
         if progress is not None:
             progress(j, rec)
@@ -218,6 +227,18 @@ def run_identification(backend, settings, model, gains=None, progress=None):
     result.full_frf = est   # the whole measured band, for the robustness filter
     result.seconds = time.perf_counter() - t0
     return result
+
+
+#: Runs again of an excitation trial that aborted with late commands in it (realtime:
+#: a stall of the machine's loop, not the excitation; seen once in 3 realtime reproduces
+#: on the 2-core VM, 5.2 % of the commands late). An abort without late commands is the
+#: excitation's own and refuses the identification as before.
+EXCITATION_RETRIES = 2
+
+
+def _aborted_late(rec):
+    """Tell whether a record was aborted and has commands that came late."""
+    return bool(rec.meta.get('aborted')) and bool(np.any(rec.u_applied != rec.u))
 
 
 #: Passes of the late-command correction: each corrects with the model the previous one fitted.
