@@ -50,6 +50,29 @@ def test_the_fit_follows_the_true_slope(name):
     assert np.max(np.abs(est.slope(u) - truth / truth[0])) < 0.04
 
 
+def test_lost_readings_are_bridged():
+    # 0.5 % of the readings lost (the record holds the previous one, as the controller
+    # records it): bridged, the fit is as close as with every reading.
+    config, driver, rec = _first_trial('saturation_deep')
+    full = _fit(driver, rec)
+    n = rec.signals.shape[1]
+    lost = np.sort(np.random.default_rng(2).choice(np.arange(30, n - 30), n // 200,
+                                                   replace=False))
+    y = rec.y.copy()
+    for k in lost:
+        y[k] = y[k - 1]
+    m = driver.learner.nominal_model
+    ts = driver.backend.sample_time
+    args = (ts, driver.backend.delay_samples, estimate_cutoff(ts), m.mass_over_kf,
+            m.damping_over_kf)
+    bridged = estimate_slope(y, rec.u_applied, *args, lost_at=lost)
+    held = estimate_slope(y, rec.u_applied, *args)
+    u = np.linspace(0.0, full.peak_command, 50)
+    assert np.max(np.abs(bridged.slope(u) - full.slope(u))) < 0.01
+    assert np.max(np.abs(held.slope(u) - full.slope(u))) > \
+        3.0 * np.max(np.abs(bridged.slope(u) - full.slope(u)))
+
+
 def test_no_saturation_is_not_found():
     config = config_for('default')
     data = {node: {'ros__parameters': {}} for node in ('plant_simulator',)}

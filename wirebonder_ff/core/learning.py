@@ -582,7 +582,8 @@ class FeedforwardLearner(MachineSteps, FitSteps):
             rec.y, rec.u_applied, run.sp.sample_time, self.delay_samples + model.delay_samples,
             estimate_cutoff(run.sp.sample_time, model.flex_frequency_hz), model.mass_over_kf,
             model.damping_over_kf,
-            friction.smoothing_velocity if friction is not None else 1e-3)
+            friction.smoothing_velocity if friction is not None else 1e-3,
+            lost_at=rec.meta.get('lost_at') or ())
         self.slope = estimate  # the run_ilc reply's saturation_slope (no event: routine)
         if estimate is None or not estimate.significant:
             return None

@@ -101,7 +101,7 @@ class SlopeEstimate:
 
 
 def estimate_slope(y, u_applied, sample_time, delay_samples, cutoff, mass_over_kf,
-                   damping_over_kf, smoothing_velocity=1e-3):
+                   damping_over_kf, smoothing_velocity=1e-3, lost_at=()):
     """
     Fit the saturation's shape to one trial by the force balance.
 
@@ -120,6 +120,10 @@ def estimate_slope(y, u_applied, sample_time, delay_samples, cutoff, mass_over_k
         The nominal model's m/Kf [A s^2/m] and d/Kf [A s/m].
     smoothing_velocity : float
         v_s of the friction term [m/s] (the friction estimate's, or a default).
+    lost_at : sequence of int
+        Samples whose encoder reading never arrived (``meta['lost_at']``: the record
+        holds the previous reading there); bridged by linear interpolation, since a
+        held reading differentiated twice is an acceleration spike of ``v / Ts``.
 
     Returns
     -------
@@ -127,9 +131,16 @@ def estimate_slope(y, u_applied, sample_time, delay_samples, cutoff, mass_over_k
         None when the trial is too short or has no command.
 
     """
-    y = np.asarray(y, dtype=float)
+    y = np.array(y, dtype=float)
     u = np.asarray(u_applied, dtype=float)
     d = int(delay_samples)
+    lost = np.asarray(sorted({int(k) for k in lost_at if 0 <= int(k) < y.size}), dtype=int)
+    if lost.size:
+        good = np.ones(y.size, dtype=bool)
+        good[lost] = False
+        if np.count_nonzero(good) < 2:
+            return None
+        y[lost] = np.interp(lost, np.flatnonzero(good), y[good])
     if not 0.0 < cutoff < 1.0:
         raise ValueError(f'cutoff = {cutoff!r} must be in (0, 1) (a fraction of Nyquist)')
     peak = float(np.max(np.abs(u))) if u.size else 0.0
