@@ -6,6 +6,8 @@ training task; everything goes through ``/ilc_learner/*`` (std_srvs/Trigger, YAM
 replies) and the controller's parameter services.
 """
 
+import math
+
 from node_client import config_dict, node_set, write_config
 import pytest
 from ros_harness import ros_context
@@ -31,6 +33,13 @@ def test_run_ilc_fit_wiener_run_ilc_bf_recover_the_plant(tmp_path):
             assert ok, f'run_ilc failed: {noilc}\n{client.logs()}'
             assert noilc['trials'] == 8 and len(noilc['rms_error']) == 8
             assert noilc['rms_error'][-1] < 0.01 * noilc['rms_error'][0], noilc
+            # What NOILC learned through (docs/contracts.md): the tanh's slope at the peak
+            # command (sech^2 of u / i_max; the fit is within a few % of it), no friction.
+            slope = noilc['saturation_slope']
+            assert slope['significant'], noilc
+            truth = 1.0 / math.cosh(slope['peak_command'] / plant['i_max']) ** 2
+            assert slope['least_slope'] == pytest.approx(truth, abs=0.03), noilc
+            assert noilc['friction'] is not None and not noilc['friction']['significant']
 
             ok, fit = client.trigger('ilc_learner/fit_wiener', timeout=60.0)
             assert ok, f'fit_wiener failed: {fit}\n{client.logs()}'
