@@ -29,7 +29,8 @@ from .sensitivity import closed_loop_process_sensitivity, delayed_input
 
 __all__ = ['FrictionEstimate', 'estimate_friction', 'friction_damping', 'FrictionNoilc',
            'ltv_tracking', 'closed_loop_input_parts', 'REST_STEP_WEIGHT',
-           'SIGNIFICANT_FRACTION', 'ESTIMATE_CUTOFF', 'MODE_MARGIN', 'estimate_cutoff']
+           'SIGNIFICANT_FRACTION', 'ESTIMATE_CUTOFF', 'MODE_MARGIN', 'estimate_cutoff',
+           'force_balance_signals', 'check_cutoff']
 
 #: The friction model is used when F_c / Kf exceeds this fraction of the peak |command|.
 SIGNIFICANT_FRACTION = 0.002
@@ -92,7 +93,66 @@ class FrictionEstimate:
                 'significant': bool(self.significant), 'samples': int(self.samples)}
 
 
-def estimate_friction(y, u_applied, sample_time, delay_samples, cutoff=ESTIMATE_CUTOFF):
+def check_cutoff(cutoff):
+    """Raise ``ValueError`` unless a low-pass cut-off is in (0, 1) (a fraction of Nyquist)."""
+    if not 0.0 < cutoff < 1.0:
+        raise ValueError(f'cutoff = {cutoff!r} must be in (0, 1) (a fraction of Nyquist)')
+
+
+def force_balance_signals(y, u_applied, sample_time, delay_samples, cutoff, lost_at=()):
+    """
+    Return the signals of a force balance over one trial, zero-phase low-passed.
+
+    Shared by :func:`estimate_friction` and
+    :func:`~.saturation_slope.estimate_slope`.
+
+    Parameters
+    ----------
+    y, u_applied : numpy.ndarray
+        Encoder reading [m] and the applied command [A] of a trial, shape ``(N,)``.
+    sample_time : float
+        Ts [s].
+    delay_samples : int
+        Loop delay d plus the model's input delay [samples]: ``u_applied[k]``
+        acts over ``[t_k+d, t_k+d+1]``.
+    cutoff : float
+        Cut-off of the zero-phase low-pass, a fraction of Nyquist [-], in (0, 1).
+    lost_at : sequence of int
+        Samples whose encoder reading never arrived (``meta['lost_at']``: the record
+        holds the previous reading there); bridged by linear interpolation, since a
+        held reading differentiated twice is an acceleration spike of ``v / Ts``.
+
+    Returns
+    -------
+    tuple
+        ``(current, lowpass, v, acc)``: the command acting over ``[t_k, t_k+1]``
+        [A] (delayed, not filtered); ``lowpass(x)``, the hold-interval value of a
+        signal of that timing, centred and low-passed like v and acc; the velocity
+        [m/s] and acceleration [m/s^2] of the low-passed reading.
+
+    """
+    y = np.array(y, dtype=float)
+    u = np.asarray(u_applied, dtype=float)
+    d = int(delay_samples)
+    check_cutoff(cutoff)
+    lost = np.asarray(sorted({int(k) for k in lost_at if 0 <= int(k) < y.size}), dtype=int)
+    if lost.size:
+        good = np.ones(y.size, dtype=bool)
+        good[lost] = False
+        if np.count_nonzero(good) >= 2:
+            y[lost] = np.interp(lost, np.flatnonzero(good), y[good])
+    b, a = butter(2, cutoff)
+
+    def lowpass(x):
+        return filtfilt(b, a, 0.5 * (x + np.concatenate([[0.0], x[:-1]])))
+
+    current = np.concatenate([np.zeros(d), u[:u.size - d]])  # over [t_k, t_k+1]
+    v = np.gradient(filtfilt(b, a, y)) / sample_time
+    return current, lowpass, v, np.gradient(v) / sample_time
+
+
+def estimate_friction(y, u_applied, sample_time, delay_samples, cutoff=ESTIMATE_CUTOFF,
+                      lost_at=()):
     """
     Fit F_c / Kf and v_s to one trial.
 
@@ -108,6 +168,8 @@ def estimate_friction(y, u_applied, sample_time, delay_samples, cutoff=ESTIMATE_
     cutoff : float
         Cut-off of the zero-phase low-pass on y and the current, as a fraction
         of the Nyquist frequency [-], in (0, 1).
+    lost_at : sequence of int
+        Lost readings, bridged (:func:`force_balance_signals`).
 
     Returns
     -------
@@ -115,16 +177,10 @@ def estimate_friction(y, u_applied, sample_time, delay_samples, cutoff=ESTIMATE_
         The estimate; ``coulomb_over_kf`` is 0 when the fit finds none.
 
     """
-    y = np.asarray(y, dtype=float)
     u = np.asarray(u_applied, dtype=float)
-    d = int(delay_samples)
-    if not 0.0 < cutoff < 1.0:
-        raise ValueError(f'cutoff = {cutoff!r} must be in (0, 1) (a fraction of Nyquist)')
-    b, a = butter(2, cutoff)
-    current = np.concatenate([np.zeros(d), u[:u.size - d]])  # over [t_k, t_k+1]
-    current = filtfilt(b, a, 0.5 * (current + np.concatenate([[0.0], current[:-1]])))
-    v = np.gradient(filtfilt(b, a, y)) / sample_time
-    acc = np.gradient(v) / sample_time
+    current, lowpass, v, acc = force_balance_signals(y, u, sample_time, delay_samples, cutoff,
+                                                     lost_at)
+    current = lowpass(current)
     peak = float(np.max(np.abs(u))) if u.size else 0.0
     use = np.abs(current) < _SMALL_COMMAND * peak
     use[:20] = use[-20:] = False

@@ -546,7 +546,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
             delay = self.delay_samples + self.nominal_model.delay_samples
             cutoff = estimate_cutoff(run.sp.sample_time, self.nominal_model.flex_frequency_hz)
             run.friction = estimate_friction(rec.y, rec.u_applied, run.sp.sample_time, delay,
-                                             cutoff)
+                                             cutoff, lost_at=rec.meta.get('lost_at') or ())
             self.friction = run.friction
             if run.friction.significant:
                 self.events.append(

@@ -29,7 +29,8 @@ time-varying model of :class:`~.friction.FrictionNoilc`).
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import butter, filtfilt
+
+from .friction import check_cutoff, force_balance_signals
 
 __all__ = ['SlopeEstimate', 'estimate_slope', 'SLOPE_SIGNIFICANT', 'SLOPE_MIN', 'SLOPE_MAX']
 
@@ -121,9 +122,7 @@ def estimate_slope(y, u_applied, sample_time, delay_samples, cutoff, mass_over_k
     smoothing_velocity : float
         v_s of the friction term [m/s] (the friction estimate's, or a default).
     lost_at : sequence of int
-        Samples whose encoder reading never arrived (``meta['lost_at']``: the record
-        holds the previous reading there); bridged by linear interpolation, since a
-        held reading differentiated twice is an acceleration spike of ``v / Ts``.
+        Lost readings, bridged (:func:`~.friction.force_balance_signals`).
 
     Returns
     -------
@@ -131,30 +130,14 @@ def estimate_slope(y, u_applied, sample_time, delay_samples, cutoff, mass_over_k
         None when the trial is too short or has no command.
 
     """
-    y = np.array(y, dtype=float)
+    check_cutoff(cutoff)
     u = np.asarray(u_applied, dtype=float)
-    d = int(delay_samples)
-    lost = np.asarray(sorted({int(k) for k in lost_at if 0 <= int(k) < y.size}), dtype=int)
-    if lost.size:
-        good = np.ones(y.size, dtype=bool)
-        good[lost] = False
-        if np.count_nonzero(good) < 2:
-            return None
-        y[lost] = np.interp(lost, np.flatnonzero(good), y[good])
-    if not 0.0 < cutoff < 1.0:
-        raise ValueError(f'cutoff = {cutoff!r} must be in (0, 1) (a fraction of Nyquist)')
     peak = float(np.max(np.abs(u))) if u.size else 0.0
-    if u.size < 4 * _EDGE or d >= u.size or not peak > 0.0:
+    if u.size < 4 * _EDGE or int(delay_samples) >= u.size or not peak > 0.0:
         return None
-    b, a = butter(2, cutoff)
-    current = np.concatenate([np.zeros(d), u[:u.size - d]])  # acting over [t_k, t_k+1]
+    current, lowpassed, v, acc = force_balance_signals(y, u, sample_time, delay_samples,
+                                                       cutoff, lost_at)
     w = current / peak
-    v = np.gradient(filtfilt(b, a, y)) / sample_time
-    acc = np.gradient(v) / sample_time
-
-    def lowpassed(x):  # the ZOH value over [t_k, t_k+1], centred like v and a
-        return filtfilt(b, a, 0.5 * (x + np.concatenate([[0.0], x[:-1]])))
-
     x = np.column_stack([lowpassed(current), lowpassed(current * w ** 2),
                          lowpassed(current * w ** 4), -np.tanh(v / smoothing_velocity),
                          -np.ones_like(v)])
