@@ -64,6 +64,23 @@ def test_time_varying_update_equals_dense_lifted_oracle():
     assert np.max(np.abs(plain - out.f)) > 1e-3 * np.max(np.abs(plain))
 
 
+def test_the_model_along_a_trial_is_the_update_model():
+    # What the late-command correction applies (corrected_error through the friction and
+    # the slope) is the operator the update solves through, along the same trial.
+    n = 240
+    nominal, solver = _solver()
+    est = FrictionEstimate(0.2, 1e-3, 5.0, 1000)
+    fn = FrictionNoilc(nominal, CONFIG.gains, 2, est, solver)
+    y = _velocity_profile(n)
+    rng = np.random.default_rng(6)
+    f, slope = rng.standard_normal(n), 1.0 - 0.4 * rng.random(n)
+    levels = np.rint(friction_damping(y, est, TS) * 32).astype(int)
+    for s in (None, slope):
+        assert_allclose(fn.along(y, TS, s).apply(f), fn.apply(levels, f, s), rtol=0, atol=0)
+    assert np.max(np.abs(fn.along(y, TS).apply(f) - solver.sp.apply(f))) > \
+        0.1 * np.max(np.abs(solver.sp.apply(f)))  # not the LTI SP_hat
+
+
 def test_a_constant_input_gain_is_a_weaker_motor():
     # Closed form: the loop with the plant input scaled by s is the loop of the model
     # with Kf scaled by s (P is linear in Kf), and the slope acts inside the loop.

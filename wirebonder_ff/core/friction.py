@@ -321,6 +321,14 @@ class FrictionNoilc:
             x = a_seq[index[k]] @ x + (b if s is None else s[k] * b) * fk
         return out * self._sigma
 
+    def along(self, y, sample_time, input_gain=None):
+        """
+        Return the model along one trial as an operator: ``.apply(f)`` is ``SP_k f`` [m].
+
+        What :func:`~.correction.corrected_error` needs of SP_hat, time-varying.
+        """
+        return _Along(self, self._sequence(self.levels(y, sample_time), input_gain))
+
     def levels(self, y, sample_time):
         """Return the damping level index per sample of a trial (0 without friction)."""
         if self.estimate is None:
@@ -367,6 +375,17 @@ class FrictionNoilc:
                                       lam + mu, input_gain=s)
         predicted = error - self._apply(sequence, f - f_j)
         return NoilcSolution(f=f, predicted_error=predicted, transient=f.size)
+
+
+class _Along:
+    """The time-varying model of :class:`FrictionNoilc` along one trial."""
+
+    def __init__(self, model, sequence):
+        self._model, self._sequence = model, sequence
+
+    def apply(self, f):
+        """Return ``SP_k f`` (zero initial state) [m]."""
+        return self._model._apply(self._sequence, np.asarray(f, dtype=float))
 
 
 def closed_loop_input_parts(nominal, gains, delay_samples):

@@ -457,7 +457,11 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         self.feedforward = rec.f.copy()
         # Late commands: learn from the error the trial would have had with them on time,
         # and judge f by it too (on the wall clock the late commands vary trial to trial).
-        error = corrected_error(rec, run.sp)
+        # Through the friction / the saturation's slope along the trial when NOILC learns
+        # through them: the LTI SP_hat is 10-40 x off at rest on a friction stage.
+        ltv, slope = self._ltv_model(run, rec)
+        error = corrected_error(rec, run.sp if ltv is None else
+                                ltv.along(rec.y, run.sp.sample_time, slope))
         late = bool(np.any(rec.u_applied != rec.u))
         judged = _rms(error) if late else rec.rms_error
         run.last_judged = judged
@@ -495,12 +499,8 @@ class FeedforwardLearner(MachineSteps, FitSteps):
             if cc > 0.0:
                 innovation = innovation - (float(innovation @ change) / cc) * change
             run.noise_ms = min(run.noise_ms, 0.5 * float(np.mean(innovation ** 2)))
-        friction = self._friction_solver(run, rec)
-        slope = self._input_gain(run, rec)
-        if slope is not None and friction is None:
-            friction = self._ltv_solver(run, None)
-        step = run.solver.update(error, rec.f) if friction is None else \
-            friction.update(error, rec.f, rec.y, run.sp.sample_time, input_gain=slope)
+        step = run.solver.update(error, rec.f) if ltv is None else \
+            ltv.update(error, rec.f, rec.y, run.sp.sample_time, input_gain=slope)
         filtered = self._filtered(run, step.f)
         gain = self._noise_gain(run, error)
         run.last_error = error
@@ -556,6 +556,19 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         if not run.friction.significant:
             return None
         return self._ltv_solver(run, run.friction)
+
+    def _ltv_model(self, run, rec):
+        """
+        Return the time-varying NOILC update for a trial and its slope, or ``(None, None)``.
+
+        Through the Coulomb friction (:meth:`_friction_solver`) and/or the
+        saturation's slope (:meth:`_input_gain`) where they are significant.
+        """
+        friction = self._friction_solver(run, rec)
+        slope = self._input_gain(run, rec)
+        if slope is not None and friction is None:
+            friction = self._ltv_solver(run, None)
+        return friction, slope
 
     def _ltv_solver(self, run, friction):
         """Return the (cached) time-varying NOILC update of the call, for ``friction``."""
