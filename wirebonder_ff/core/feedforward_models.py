@@ -14,6 +14,14 @@ of the fitted atanh and algebraic curves, projected on the knots), then
 trust-region least squares with the analytic Jacobian. The parameter
 uncertainty is ``cov = (J^T J)^-1 K / (n - p)``.
 
+A model whose ``inverse`` is ``simulated`` replaces the velocity,
+acceleration and coulomb rows by the sample-by-sample inverse of the rigid body
+with Coulomb friction (:mod:`wirebonder_ff.core.simulated_inverse`). It is
+fitted by the output error of the training trial's closed loop through the
+model (:class:`~wirebonder_ff.core.closed_loop_model.ClosedLoopModel`, the
+reason in its docstring): from the fit of the same bases as rows, trust-region
+least squares on ``(theta, v_s, phi)`` with a forward-difference Jacobian.
+
 The choice between them (:func:`~wirebonder_ff.core.model_choice.choose_model`)
 is by K-fold cross-validation over the moves of the training task, with a tie
 rule for the number of parameters; see its docstring for why.
@@ -30,10 +38,18 @@ from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforw
                     operator_jacobian, RIPPLE_BASES, RIPPLE_PERIOD, validate_bases)
 from .nonlinearity import make_nonlinearity, Monotone, NONLINEARITIES
 from .shape_search import search_scalar, SHAPE_RANGES
+from .simulated_inverse import INVERSE_BASES, simulated_inverse
 from .wiener import _validate_fit_data, DOMAIN_MARGIN, gauss_newton
 
-__all__ = ['ModelSpec', 'CANDIDATES', 'DEFAULT_CANDIDATES', 'parse_candidate', 'ModelFit',
-           'fit_model', 'model_feedforward']
+__all__ = ['ModelSpec', 'INVERSES', 'CANDIDATES', 'DEFAULT_CANDIDATES', 'parse_candidate',
+           'ModelFit', 'fit_model', 'model_feedforward', 'predicted_error']
+
+#: How a model computes its input x of h: ``bases`` (``Psi(r) theta``) or ``simulated``
+#: (:func:`~wirebonder_ff.core.simulated_inverse.simulated_inverse`).
+INVERSES = ('bases', 'simulated')
+
+#: Output nonlinearities a ``simulated`` model may have (those the model plant inverts).
+SIMULATED_NONLINEARITIES = ('atanh', 'algebraic', 'identity')
 
 
 @dataclass(frozen=True)
@@ -57,6 +73,10 @@ class ModelSpec:
     ripple_period : float
         Period of the ``ripple_sin`` / ``ripple_cos`` bases [m]; 0: estimated
         from the data by the fit (one more parameter).
+    inverse : str
+        ``bases`` (the rows of the reference) or ``simulated`` (the simulated
+        inverse of the rigid body with friction; bases from velocity,
+        acceleration, coulomb; h atanh, algebraic or identity).
 
     """
 
@@ -66,6 +86,7 @@ class ModelSpec:
     coulomb_velocity: float = COULOMB_VELOCITY
     knots: int = 4
     ripple_period: float = 0.0
+    inverse: str = 'bases'
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
@@ -81,6 +102,22 @@ class ModelSpec:
             raise ValueError(f'model {self.name}: knots = {self.knots!r} must be in 1 .. 16')
         if not (math.isfinite(self.ripple_period) and self.ripple_period >= 0.0):
             raise ValueError(f'model {self.name}: ripple_period must be finite and >= 0')
+        if self.inverse not in INVERSES:
+            raise ValueError(f'model {self.name}: inverse {self.inverse!r} must be one of '
+                             f'{", ".join(INVERSES)}')
+        if self.simulated:
+            if any(b not in INVERSE_BASES for b in self.bases) or \
+                    'acceleration' not in self.bases:
+                raise ValueError(f'model {self.name}: a simulated inverse needs bases from '
+                                 f'{", ".join(INVERSE_BASES)} with acceleration')
+            if self.nonlinearity not in SIMULATED_NONLINEARITIES:
+                raise ValueError(f'model {self.name}: a simulated inverse needs nonlinearity '
+                                 f'{", ".join(SIMULATED_NONLINEARITIES)}')
+
+    @property
+    def simulated(self):
+        """Whether x is the simulated inverse (not the rows ``Psi(r) theta``)."""
+        return self.inverse == 'simulated'
 
     @property
     def ripple(self):
@@ -104,6 +141,8 @@ class ModelSpec:
             out['knots'] = int(self.knots)
         if self.ripple:
             out['ripple_period'] = float(self.ripple_period)
+        if self.simulated:
+            out['inverse'] = self.inverse
         return out
 
 
@@ -125,6 +164,7 @@ CANDIDATES = {
     'flex': ModelSpec('flex', _VA + ('jerk', 'snap'), 'atanh'),
     'ripple': ModelSpec('ripple', _VA + RIPPLE_BASES, 'atanh'),
     'full': ModelSpec('full', _VAC + ('jerk', 'snap') + RIPPLE_BASES, 'algebraic', **_EST),
+    'inverse': ModelSpec('inverse', _VAC, 'atanh', inverse='simulated', **_EST),
 }
 
 #: The default ``fit.candidates``: the paper's model, the linear one it replaces, one model
@@ -133,11 +173,14 @@ CANDIDATES = {
 #: ``m (a + 2 zeta / w j + snap / w^2)``; a force ripple: the rigid rows divided by
 #: ``1 + c . (sin, cos)(2 pi r / P)``, P estimated from the data), all at once, and the
 #: learned monotone inverse (4 knots with Coulomb friction, 8 without) for a saturation of
-#: no known shape. On the rigid stage jerk and snap only fit f_NOILC's own small
-#: systematic errors: the choice rule (significance, noise tie) keeps them out.
+#: no known shape, and the simulated inverse of the rigid body with Coulomb friction
+#: (``inverse``: what the friction does within the sample of a move start, which no row
+#: of the reference expresses). On the rigid stage jerk and snap only fit f_NOILC's own
+#: small systematic errors: the choice rule (significance, noise tie) keeps them out.
 DEFAULT_CANDIDATES = tuple(CANDIDATES[k] for k in
                            ('paper', 'linear', 'coulomb', 'algebraic', 'coulomb_algebraic',
-                            'coulomb_monotone', 'monotone8', 'jerk', 'flex', 'ripple', 'full'))
+                            'coulomb_monotone', 'monotone8', 'jerk', 'flex', 'ripple', 'full',
+                            'inverse'))
 
 
 def parse_candidate(text):
@@ -148,7 +191,8 @@ def parse_candidate(text):
     ----------
     text : str
         A name of :data:`CANDIDATES`, or ``'[name=]basis+basis+...:nonlinearity'``,
-        e.g. ``'velocity+acceleration+jerk:algebraic'``.
+        e.g. ``'velocity+acceleration+jerk:algebraic'``; ``':nonlinearity:simulated'``
+        makes the simulated inverse of those bases (its Coulomb smoothing estimated).
 
     Returns
     -------
@@ -163,13 +207,16 @@ def parse_candidate(text):
     if not sep:
         raise ValueError(f'fit.candidates entry {text!r} must be one of '
                          f'{", ".join(CANDIDATES)} or "basis+basis:nonlinearity"')
+    nonlin, _, inverse = nonlin.partition(':')
     bases = tuple(b.strip() for b in bases.split('+'))
-    return ModelSpec(name.strip() or body, bases, nonlin.strip())
+    inverse = inverse.strip() or 'bases'
+    extra = {'coulomb_velocity': 0.0} if inverse == 'simulated' else {}
+    return ModelSpec(name.strip() or body, bases, nonlin.strip(), inverse=inverse, **extra)
 
 
 def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
                       coulomb_velocity=COULOMB_VELOCITY, margin=DOMAIN_MARGIN,
-                      ripple_period=RIPPLE_PERIOD):
+                      ripple_period=RIPPLE_PERIOD, inverse='bases'):
     """
     Compute the feedforward of a model for one reference, as the controller does.
 
@@ -194,6 +241,8 @@ def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
         Domain guard margin.
     ripple_period : float
         Period of the ripple bases [m].
+    inverse : str
+        ``bases`` or ``simulated`` (:data:`INVERSES`).
 
     Returns
     -------
@@ -205,6 +254,10 @@ def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
     """
     h = nonlinearity if not isinstance(nonlinearity, str) else \
         make_nonlinearity(nonlinearity, params)
+    if inverse == 'simulated':
+        return h(simulated_inverse(r, sample_time, theta, bases, coulomb_velocity), margin)
+    if inverse != 'bases':
+        raise ValueError(f'inverse {inverse!r} must be one of {", ".join(INVERSES)}')
     basis = feedforward_basis(r, sample_time, bases, coulomb_velocity, ripple_period)
     theta = np.asarray(theta, dtype=float)
     if theta.shape != (len(basis),) or not np.all(np.isfinite(theta)):
@@ -279,7 +332,8 @@ class ModelFit:
         """``(f, clipped)`` of this model for a reference; see :func:`model_feedforward`."""
         return model_feedforward(r, sample_time, self.spec.bases, self.theta,
                                  self.nonlinearity, coulomb_velocity=self.coulomb_velocity,
-                                 margin=margin, ripple_period=self.ripple_period)
+                                 margin=margin, ripple_period=self.ripple_period,
+                                 inverse=self.spec.inverse)
 
     def as_dict(self):
         """results.json ``models`` entry."""
@@ -302,7 +356,8 @@ class ModelFit:
         """Rebuild from :meth:`as_dict` output."""
         spec = ModelSpec(name, tuple(data['bases']), data['nonlinearity'],
                          float(data.get('coulomb_velocity', COULOMB_VELOCITY)),
-                         int(data.get('knots', 4)), float(data.get('ripple_period', 0.0)))
+                         int(data.get('knots', 4)), float(data.get('ripple_period', 0.0)),
+                         str(data.get('inverse', 'bases')))
         params = dict(data['parameters'])
         theta = np.asarray(params.pop('theta'), dtype=float)
         if theta.shape != (len(spec.bases),):
@@ -398,7 +453,7 @@ def _peak_of(x):
 
 
 def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.6, 60.0),
-              margin=DOMAIN_MARGIN):
+              margin=DOMAIN_MARGIN, closed_loop=None, start=None):
     """
     Control-relevant fit of one model class (eq. 10-11 for any basis and h).
 
@@ -421,6 +476,13 @@ def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.
         Range of phi relative to ``max |f_NOILC|``.
     margin : float
         Domain guard margin.
+    closed_loop : wirebonder_ff.core.closed_loop_model.ClosedLoopModel, optional
+        The training trials' loop; required by a ``simulated`` model, whose
+        cost is the output error through it (``r`` must be its reference
+        previewed by the loop and drive delays, as for every model).
+    start : ModelFit, optional
+        A fit of the same ``simulated`` model to start from (the folds of the
+        cross-validation start from the fit on all the data).
 
     Returns
     -------
@@ -440,6 +502,11 @@ def fit_model(sp, f_target, r, spec, weights=None, grid_points=24, phi_range=(0.
         if weights.shape != r.shape or not np.all(np.isfinite(weights)) \
                 or np.any(weights < 0.0) or not np.any(weights):
             raise ValueError('weights must be finite, >= 0, not all zero, one per sample')
+    if spec.simulated:
+        fit = _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margin,
+                             closed_loop, start)
+        fit.seconds = time.perf_counter() - t0
+        return fit
     estimated = [n for n, on in (('coulomb_velocity', 'coulomb' in spec.bases),
                                  ('ripple_period', spec.ripple)) if on and not getattr(spec, n)]
     shapes = {'coulomb_velocity': spec.coulomb_velocity or COULOMB_VELOCITY,
@@ -587,3 +654,133 @@ def _fit_monotone(prob, spec, f_target, r, weights, theta_lin, best, grid_points
         if out is None or cost < out[0]:
             out = (cost, theta1, h1)
     return out
+
+
+#: Largest trust-region evaluations of the output-error fit (each a closed-loop trial).
+SIMULATED_EVALUATIONS = 40
+
+
+def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margin, closed_loop,
+                   start):
+    """Output-error fit of a simulated-inverse model (see the module docstring)."""
+    if closed_loop is None:
+        raise ValueError(f'model {spec.name}: a simulated inverse is fitted through the '
+                         'closed-loop model of the trials; none was given')
+    if closed_loop.reference.shape != r.shape:
+        raise ValueError(f'model {spec.name}: the closed-loop model has '
+                         f'{closed_loop.reference.size} samples, the data {r.size}')
+    estimate_vs = 'coulomb' in spec.bases and spec.coulomb_velocity == 0.0
+    if start is None:
+        # The same bases as rows of the reference: theta, phi and v_s to start from.
+        start = fit_model(sp, f_target, r, replace(spec, inverse='bases'), weights,
+                          grid_points, phi_range, margin)
+    theta0 = np.array(start.theta, dtype=float)
+    phi0 = start.nonlinearity.parameters().get('phi') if spec.nonlinearity != 'identity' \
+        else None
+    peak = _peak_of(f_target)
+    with_phi = spec.nonlinearity != 'identity'
+    if with_phi and (phi0 is None or not math.isfinite(phi0)):
+        phi0 = phi_range[1] * peak  # the start was at the linear limit
+    vs0 = start.coulomb_velocity if 'coulomb' in spec.bases else COULOMB_VELOCITY
+    vs_lo, vs_hi = SHAPE_RANGES['coulomb_velocity']
+    vs0 = min(max(vs0, vs_lo), vs_hi)
+    index = {b: i for i, b in enumerate(spec.bases)}
+    theta0[index['acceleration']] = max(theta0[index['acceleration']], 1e-9)
+    lower = np.full(theta0.size, -np.inf)
+    upper = np.full(theta0.size, np.inf)
+    lower[index['acceleration']] = 1e-3 * theta0[index['acceleration']]
+    for name in ('velocity', 'coulomb'):
+        if name in index:  # the model plant's damping and friction are >= 0
+            lower[index[name]] = 0.0
+            theta0[index[name]] = max(theta0[index[name]], 0.0)
+    p0, lo, hi = [theta0], [lower], [upper]
+    if estimate_vs:
+        p0.append([math.log(vs0)])
+        lo.append([math.log(vs_lo)])
+        hi.append([math.log(vs_hi)])
+    if with_phi:
+        phi_lo, phi_hi = phi_range[0] * peak, phi_range[1] * peak
+        phi0 = min(max(phi0, phi_lo * 1.001), phi_hi)
+        p0.append([math.log(phi0)])
+        lo.append([math.log(phi_lo)])
+        hi.append([math.log(phi_hi)])
+    p0, lo, hi = np.concatenate(p0), np.concatenate(lo), np.concatenate(hi)
+    nb = theta0.size
+    select = np.ones(r.size, dtype=bool) if weights is None else weights > 0.0
+    wsel = None if weights is None else np.sqrt(weights[select])
+    energy_full = sp.apply(f_target)
+    energy = float(np.sum((energy_full[select] * (1.0 if wsel is None else wsel)) ** 2))
+    scale = 1.0 / max(math.sqrt(energy / max(int(select.sum()), 1)), 1e-300)
+
+    def split(p):
+        vs = math.exp(p[nb]) if estimate_vs else (spec.coulomb_velocity or vs0)
+        phi = math.exp(p[-1]) if with_phi else None
+        return p[:nb], vs, phi
+
+    def fun(p):
+        theta, vs, phi = split(p)
+        e = closed_loop.error(f_target, theta, spec.bases, vs, phi, spec.nonlinearity)[select]
+        return e * scale if wsel is None else e * wsel * scale
+
+    sol = least_squares(fun, np.clip(p0, lo, hi), bounds=(lo, hi), method='trf',
+                        x_scale=np.maximum(np.abs(p0), 1e-6) * 1e-2, diff_step=1e-7,
+                        xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=SIMULATED_EVALUATIONS)
+    theta, vs, phi = split(sol.x)
+    cost_scaled = float(sol.fun @ sol.fun)
+    dof = max(int(select.sum()) - sol.x.size, 1)
+    std = {}
+    try:
+        cov = np.linalg.inv(sol.jac.T @ sol.jac) * cost_scaled / dof
+        sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        std = {'theta': [float(v) for v in sd[:nb]]}
+        if estimate_vs:
+            std['coulomb_velocity'] = float(vs * sd[nb])
+        if with_phi:
+            std['phi'] = float(phi * sd[-1])
+    except np.linalg.LinAlgError:
+        pass
+    h = make_nonlinearity(spec.nonlinearity, {'phi': phi} if with_phi else None)
+    _, clipped = h(simulated_inverse(r, sp.sample_time, theta, spec.bases, vs), margin)
+    return ModelFit(spec=spec, theta=np.asarray(theta, dtype=float), nonlinearity=h,
+                    cost=cost_scaled / scale ** 2, relative_cost=cost_scaled * (
+                        1.0 / scale ** 2) / max(energy, 1e-300),
+                    std=std, clipped=int(clipped), coulomb_velocity=float(vs),
+                    grid={'evaluations': int(sol.nfev), 'start': start.spec.name})
+
+
+def predicted_error(fit, sp, f_target, r, closed_loop=None, margin=DOMAIN_MARGIN):
+    """
+    Return the tracking error the fit predicts for its feedforward, relative to f_NOILC's.
+
+    Parameters
+    ----------
+    fit : ModelFit
+        A fitted model.
+    sp : wirebonder_ff.core.sensitivity.ProcessSensitivity
+        The model SP_hat.
+    f_target : numpy.ndarray
+        f_NOILC [A].
+    r : numpy.ndarray
+        The reference the fit was made on (previewed) [m].
+    closed_loop : wirebonder_ff.core.closed_loop_model.ClosedLoopModel, optional
+        Required for a ``simulated`` model.
+    margin : float
+        Domain guard margin.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``SP_hat (f_NOILC - f)`` for a model of rows; for a ``simulated`` model the
+        output error of its closed loop driven by f_NOILC (what it fits) [m],
+        shape ``(N,)``. A window of it is the held-out cost of cross-validation.
+
+    """
+    if fit.spec.simulated:
+        if closed_loop is None:
+            raise ValueError(f'model {fit.spec.name}: its predicted error needs the '
+                             'closed-loop model')
+        phi = fit.nonlinearity.parameters().get('phi')
+        return closed_loop.error(f_target, fit.theta, fit.spec.bases, fit.coulomb_velocity,
+                                 phi, fit.spec.nonlinearity)
+    f, _ = fit.feedforward(r, sp.sample_time, margin)
+    return sp.apply(np.asarray(f_target, dtype=float) - f)

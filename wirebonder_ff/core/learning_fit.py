@@ -18,6 +18,7 @@ import math
 import numpy as np
 
 from .bases import DEFAULT_BASES
+from .closed_loop_model import ClosedLoopModel
 from .correction import corrected_error
 from .feedforward import FeedforwardSpec, preview
 from .ilc_bf import run_ilc_bf
@@ -66,7 +67,9 @@ class FitSteps:
             finite = [v for v in self.noilc_rms if math.isfinite(v)]
             noise = min(finite) if finite else None  # NOILC's best rms, from the trials
             self.models = choose_model(sp, self.feedforward, r, self.candidates,
-                                       noise_rms=noise)
+                                       noise_rms=noise,
+                                       closed_loop=self.closed_loop_model(
+                                           backend_sample_time, gains, delay_samples))
         except ValueError as err:  # e.g. a one-move task: nothing to cross-validate on
             if 'cross-validation' not in str(err):
                 raise
@@ -76,6 +79,16 @@ class FitSteps:
             for fit in self.models.fits.values():
                 fit.preview_samples = drive
         return self.wiener
+
+    def closed_loop_model(self, sample_time, gains, delay_samples):
+        """
+        Return the loop of the last NOILC trials as the model sees it (output-error fits).
+
+        The task's reference, the feedback gains, the loop delay, the nominal
+        drive delay and motor constant (:class:`~.closed_loop_model.ClosedLoopModel`).
+        """
+        return ClosedLoopModel(self.reference, sample_time, gains, delay_samples,
+                               self.drive_preview, self.nominal_model.motor_constant)
 
     @property
     def drive_preview(self):

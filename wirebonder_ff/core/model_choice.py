@@ -16,7 +16,8 @@ import numpy as np
 from scipy.stats import t as student_t
 
 from .bases import DEFAULT_BASES, feedforward_basis, RIPPLE_BASES
-from .feedforward_models import _peak_of, DEFAULT_CANDIDATES, fit_model, parse_candidate
+from .feedforward_models import (_peak_of, DEFAULT_CANDIDATES, fit_model, parse_candidate,
+                                 predicted_error)
 from .wiener import _validate_fit_data, DOMAIN_MARGIN
 
 __all__ = ['TIE_TOLERANCE', 'SIGNIFICANCE', 'NOISE_TIE', 'move_windows', 'ModelChoice',
@@ -127,7 +128,7 @@ class ModelChoice:
 
 def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
                  tie=TIE_TOLERANCE, margin=DOMAIN_MARGIN, progress=None,
-                 level=SIGNIFICANCE, noise_rms=None):
+                 level=SIGNIFICANCE, noise_rms=None, closed_loop=None):
     """
     Fit every candidate and choose one by cross-validation over the moves.
 
@@ -184,6 +185,13 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
         lowest tie as well, since f_NOILC carries the noise of its trials and
         a model that predicts it better by less than the noise does not
         track better.
+    closed_loop : wirebonder_ff.core.closed_loop_model.ClosedLoopModel, optional
+        The trials' loop: a ``simulated`` candidate is fitted and held out
+        through its output error (the error its closed loop predicts for the
+        held-out move, in place of ``SP_hat (f_NOILC - f)`` there, which
+        misjudges what friction does within a sample; see
+        :mod:`~wirebonder_ff.core.closed_loop_model`). Without it such
+        candidates are left out (said in ``criterion``).
 
     Returns
     -------
@@ -194,6 +202,8 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
     specs = [parse_candidate(c) if isinstance(c, str) else c for c in candidates]
     if not specs:
         raise ValueError('fit.candidates must not be empty')
+    left_out = [s.name for s in specs if s.simulated and closed_loop is None]
+    specs = [s for s in specs if s.name not in left_out] or specs
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
         raise ValueError(f'fit.candidates names {names} must be unique')
@@ -211,9 +221,21 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
     extrapolation = int(np.argmax(peak_acc))
     target = sp.apply(f_target)
     energy = float(target @ target)
+    slack = 0.0 if noise_rms is None else NOISE_TIE * float(noise_rms) ** 2 * r.size / energy
     fits = {}
-    for spec in specs:
-        fit = fit_model(sp, f_target, r, spec, margin=margin)
+    not_fitted = []
+    rows = [spec for spec in specs if not spec.simulated]
+    simulated = [spec for spec in specs if spec.simulated]
+    for spec in rows + simulated:
+        if spec.simulated:
+            if not fits:
+                raise ValueError('fit.candidates needs a model of rows besides the '
+                                 'simulated inverses')
+            best_rows = _best(fits, tie, slack)
+            if 'coulomb' not in fits[best_rows].spec.bases:
+                not_fitted.append(spec.name)
+                continue
+        fit = fit_model(sp, f_target, r, spec, margin=margin, closed_loop=closed_loop)
         # The folds refit theta and h with the basis scales estimated on all the data
         # (the Coulomb smoothing, the ripple period): one search per model, not per fold.
         fixed = replace(spec, coulomb_velocity=fit.coulomb_velocity,
@@ -223,9 +245,9 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
         for a, b in folds:
             w = np.ones(r.size)
             w[a:b] = 0.0
-            part = fit_model(sp, f_target, r, fixed, weights=w, margin=margin)
-            f, _ = part.feedforward(r, sp.sample_time, margin)
-            res = (target - sp.apply(f))[a:b]
+            part = fit_model(sp, f_target, r, fixed, weights=w, margin=margin,
+                             closed_loop=closed_loop, start=fit if spec.simulated else None)
+            res = predicted_error(part, sp, f_target, r, closed_loop, margin)[a:b]
             held.append(float(res @ res))
             fold_theta.append(part.theta.tolist())
         fold_theta = np.array(fold_theta)
@@ -240,7 +262,6 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
         fits[spec.name] = fit
         if progress is not None:
             progress(spec.name, fit)
-    slack = 0.0 if noise_rms is None else NOISE_TIE * float(noise_rms) ** 2 * r.size / energy
     best = _best(fits, tie, slack)
     criterion = (f'leave-one-move-out cross-validated control-relevant cost over {len(folds)} '
                  f'moves among the models whose added bases are significant (jackknife over '
@@ -249,11 +270,32 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
     if noise_rms is not None:
         criterion += (f' or within {NOISE_TIE:g} x the mean square NOILC error '
                       f'({float(noise_rms):.3g} m rms) of it')
+    if simulated:
+        criterion += ('; a simulated inverse (its cost the output error of its closed loop) '
+                      'only when the models of rows choose Coulomb friction, and then when its '
+                      'cross-validated cost is within the rule')
+    if not_fitted:
+        criterion += f'; not fitted (no Coulomb friction chosen): {", ".join(not_fitted)}'
+    if left_out:
+        criterion += (f'; left out (no closed-loop model for their output error): '
+                      f'{", ".join(left_out)}')
     return ModelChoice(fits=fits, best=best, folds=folds, tie=float(tie), criterion=criterion)
 
 
 def _best(fits, tie, slack=0.0):
-    """Fewest parameters within the tie of the lowest cv among the significant fits."""
+    """
+    Fewest parameters within the tie of the lowest cv among the significant fits.
+
+    The simulated inverses compete only when the models of rows alone choose
+    one with Coulomb friction: their cost (output error) is not the same
+    measure as ``SP_hat (f_NOILC - f)``, lower on any stage, so on its own it
+    would pick them on a stage without friction for a friction gain of 1e-7 A.
+    """
+    rows = {k: f for k, f in fits.items() if not f.spec.simulated}
+    if len(rows) < len(fits):
+        best_rows = _best(rows, tie, slack) if rows else None
+        if best_rows is None or 'coulomb' not in fits[best_rows].spec.bases:
+            return best_rows if best_rows is not None else next(iter(fits))
     admissible = {k: f for k, f in fits.items() if f.cv['significant']} or fits
     best_cv = min(f.cv['relative'] for f in admissible.values())
     bound = max((1.0 + tie) * best_cv, best_cv + slack) + 1e-12
@@ -301,7 +343,10 @@ def significance(theta, fold_theta, bases, level=SIGNIFICANCE):
         if name in DEFAULT_BASES:
             tvals.append(None)
         else:
-            tvals.append(float(abs(value) / s) if s > 0.0 else math.inf)
+            # A gain at zero in every fold (a bound of the model, e.g. no friction) is not
+            # significant, however small its spread.
+            tvals.append(float(abs(value) / s) if s > 0.0 else
+                         (math.inf if value != 0.0 else 0.0))
     # The ripple pair is one amplitude and phase: it is significant when one of them is.
     groups = [[t] for name, t in zip(bases, tvals) if t is not None and
               name not in RIPPLE_BASES]

@@ -1,0 +1,173 @@
+"""
+The training trial's closed loop as the learner models it: the output-error cost.
+
+The control-relevant cost of the paper, ``||SP_hat (f_NOILC - f)||^2``, is the
+tracking error a feedforward f would leave, predicted through the nominal LTI
+model SP_hat. On a stage with Coulomb friction that prediction fails exactly
+where it matters: within the sample of a move start the friction is a damping
+``F_c / v_s`` far stiffer than the stage, and input sequences that the stage
+ignores there (the zero at -1 of the ZOH double integrator, excited at the
+move start) SP_hat takes for errors of several times the noise floor. Fitted
+through SP_hat, the simulated-inverse model
+(:mod:`wirebonder_ff.core.simulated_inverse`) copies those components of
+f_NOILC and misses the mass and phi by 1e-4 and 2e-3, which on a new task is
+5-8 x the noise floor.
+
+:class:`ClosedLoopModel` instead simulates the trial itself through the model:
+the Hammerstein plant of the learner's model class (``phi tanh(u / phi)``, or
+the algebraic sigmoid, then the rigid body with Coulomb friction
+``theta_c tanh(v / v_s)``, the drive's delay) in the loop with the controller's
+own PID (the same discrete filter, the loop delay), driven by the reference and
+f_NOILC. If the model is right, f_NOILC makes it track r as it made the stage:
+the simulated error ``e_model`` is the cost (output error in closed loop). The
+plant is :class:`~wirebonder_ff.core.plant.HammersteinPlant` with the model's
+parameters (noise and quantisation off): the learner's model class, not the
+simulated machine's truth, which never enters.
+
+Arrays: signals are 1-D over the trial's samples.
+"""
+
+from dataclasses import dataclass
+import math
+
+import numpy as np
+
+from .feedback import DiscreteFeedback, PidGains
+from .plant import HammersteinPlant
+from .plant_parameters import PlantParameters
+from .simulated_inverse import check_inverse_bases
+from .trials import CommandDelay
+
+__all__ = ['ClosedLoopModel']
+
+#: Saturation shapes of the model plant, by the output nonlinearity that inverts them.
+_SHAPES = {'atanh': 'tanh', 'algebraic': 'algebraic', 'identity': 'tanh'}
+
+
+@dataclass(frozen=True)
+class ClosedLoopModel:
+    """
+    The closed loop of the training trials, for the output-error cost.
+
+    Attributes
+    ----------
+    reference : numpy.ndarray
+        The task's reference r [m] as the controller tracks it (not previewed),
+        shape ``(N,)``.
+    sample_time : float
+        Ts [s].
+    gains : wirebonder_ff.core.feedback.PidGains
+        The feedback gains of the trials.
+    loop_delay : int
+        ``servo.delay_samples`` [samples].
+    drive_delay : int
+        The drive's own input delay (``model.delay_samples``) [samples].
+    motor_constant : float
+        Kf of the model [N/A]; only the ratios theta are identifiable, Kf
+        scales the model's mass and forces together.
+    u_max : float
+        The controller's current limit [A] (``inf``: none).
+
+    """
+
+    reference: np.ndarray
+    sample_time: float
+    gains: PidGains
+    loop_delay: int = 0
+    drive_delay: int = 0
+    motor_constant: float = 1.0
+    u_max: float = math.inf
+
+    def __post_init__(self):
+        """Validate; raise ``ValueError`` naming the bad field."""
+        r = np.asarray(self.reference, dtype=float)
+        if r.ndim != 1 or r.size < 2 or not np.all(np.isfinite(r)):
+            raise ValueError('the closed-loop model needs a finite 1-D reference of >= 2 '
+                             'samples')
+        object.__setattr__(self, 'reference', r)
+        if not (math.isfinite(self.sample_time) and self.sample_time > 0.0):
+            raise ValueError(f'sample_time = {self.sample_time!r} must be finite and > 0')
+        for name in ('loop_delay', 'drive_delay'):
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 0:
+                raise ValueError(f'{name} = {value!r} must be an integer >= 0')
+            object.__setattr__(self, name, int(value))
+        if not (math.isfinite(self.motor_constant) and self.motor_constant > 0.0):
+            raise ValueError(f'motor_constant = {self.motor_constant!r} must be finite and > 0')
+        if not self.u_max > 0.0:
+            raise ValueError(f'u_max = {self.u_max!r} must be > 0')
+
+    def plant_parameters(self, theta, bases, coulomb_velocity, phi, nonlinearity='atanh'):
+        """
+        Return the model plant's parameters.
+
+        Parameters
+        ----------
+        theta : array_like
+            One gain per basis (:func:`~wirebonder_ff.core.simulated_inverse.check_inverse_bases`).
+        bases : sequence of str
+            Subset of velocity, acceleration, coulomb.
+        coulomb_velocity : float
+            v_s [m/s].
+        phi : float or None
+            Saturation current of the model [A] (None or inf: no saturation).
+        nonlinearity : str
+            The output nonlinearity whose saturation the plant has: ``atanh``
+            (tanh), ``algebraic``, ``identity`` (none).
+
+        Returns
+        -------
+        wirebonder_ff.core.plant_parameters.PlantParameters
+
+        """
+        theta_v, theta_m, theta_c = check_inverse_bases(bases, theta)
+        if nonlinearity not in _SHAPES:
+            raise ValueError(f'the closed-loop model has no saturation for {nonlinearity!r}')
+        kf = self.motor_constant
+        i_max = math.inf if phi is None or nonlinearity == 'identity' else float(phi)
+        return PlantParameters(
+            mass=theta_m * kf, motor_constant=kf, damping=max(theta_v, 0.0) * kf,
+            i_max=i_max,
+            servo_rate_hz=1.0 / self.sample_time, noise_std=0.0, encoder_resolution=0.0,
+            saturation_shape=_SHAPES[nonlinearity], friction_coulomb=theta_c * kf,
+            friction_smoothing_velocity=float(coulomb_velocity),
+            delay_samples=self.drive_delay)
+
+    def error(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity='atanh'):
+        """
+        Simulate one trial of the model loop; return its tracking error.
+
+        Parameters
+        ----------
+        feedforward : numpy.ndarray
+            f [A], shape ``(N,)`` (f_NOILC).
+        theta, bases, coulomb_velocity, phi, nonlinearity
+            The model, see :meth:`plant_parameters`.
+
+        Returns
+        -------
+        numpy.ndarray
+            ``e_k = r_k - y_k`` [m], shape ``(N,)``, the model starting at rest at
+            ``r_0`` with the feedback state zero.
+
+        """
+        f = np.asarray(feedforward, dtype=float)
+        r = self.reference
+        if f.shape != r.shape or not np.all(np.isfinite(f)):
+            raise ValueError('the feedforward must be finite and as long as the reference')
+        plant = HammersteinPlant(self.plant_parameters(theta, bases, coulomb_velocity, phi,
+                                                       nonlinearity))
+        feedback = DiscreteFeedback.from_gains(self.gains, self.sample_time)
+        delay = CommandDelay(self.loop_delay)
+        update, push, advance = feedback.update, delay.push, plant.advance
+        u_max = self.u_max
+        rel = (r - r[0]).tolist()
+        out = np.empty(r.size)
+        y = plant.measurement
+        for k, (r_k, f_k) in enumerate(zip(rel, f.tolist())):
+            e = r_k - y
+            out[k] = e
+            u = update(e) + f_k
+            u = u_max if u > u_max else (-u_max if u < -u_max else u)
+            y = advance(push(u))
+        return out

@@ -1,0 +1,269 @@
+"""
+The simulated inverse of a rigid body with Coulomb friction: a feedforward operator.
+
+The rows of :func:`~wirebonder_ff.core.bases.feedforward_basis` are functions of
+the reference alone. On a stage with Coulomb friction that is not enough: the
+friction force depends on the velocity the stage *has*, and around a move start
+the velocity passes through the smoothing velocity v_s (about 1 mm/s) within a
+fraction of a sample, where the friction acts like a damping ``F_c / v_s`` far
+stiffer than the stage itself. This operator instead simulates the model
+
+    theta_m dv/dt = x_k - theta_v v - theta_c tanh(v / v_s),   dy/dt = v
+
+(``theta_v = d / Kf`` [A s/m], ``theta_m = m / Kf`` [A s^2/m], ``theta_c = F_c /
+Kf`` [A], the gains of the ``velocity``, ``acceleration`` and ``coulomb`` bases)
+from rest at ``r_0`` and chooses each zero-order-hold input ``x_k`` [A] so that
+the model's position at ``t_k+1`` equals ``r_k+1``: a position deadbeat inverse,
+sample by sample (:func:`simulated_inverse`). Like the finite-difference rows it
+feeds the output nonlinearity h and is previewed by the loop delay by
+:func:`~wirebonder_ff.core.feedforward.compute_feedforward`.
+
+A ZOH double integrator has its zero at -1, so the deadbeat input alternates
+sample to sample after a move start; that is what NOILC learns on such a
+stage too (its f_NOILC has the same Nyquist-rate content), and what no smooth
+function of the reference reproduces.
+
+Integration: where the friction is saturated over the whole hold interval
+(``|v| >= SATURATED * v_s`` at both ends; the velocity is monotone in between),
+near rest (``|v| <= NEAR_REST * v_s``: tanh linear, a damping ``theta_c / v_s``)
+or absent, the interval is solved in closed form (a linear first-order ODE);
+elsewhere by RK4 over sub-steps of at most :data:`STIFF_STEP` over the local
+stiffness, with Newton on ``x_k`` through the forward sensitivity
+``d y(t_k+1) / d x_k``. The theta-Jacobian (:func:`inverse_jacobian`) is by
+forward differences. A Python loop over the samples: about 10-30 ms for
+N = 1321; it runs when a task is loaded (controller) or fitted, never in the
+servo loop.
+
+Array convention as everywhere: signals are 1-D arrays over the trial's
+samples, rows of a Jacobian one per theta.
+"""
+
+import math
+
+import numpy as np
+
+__all__ = ['INVERSE_BASES', 'SATURATED', 'NEAR_REST', 'STIFF_STEP', 'check_inverse_bases',
+           'simulated_inverse', 'inverse_jacobian']
+
+#: The bases whose gains the simulated inverse holds (``acceleration`` required).
+INVERSE_BASES = ('velocity', 'acceleration', 'coulomb')
+
+#: ``|v| / v_s`` beyond which tanh(v / v_s) is taken as its sign (1 - 8e-18 at 20).
+SATURATED = 20.0
+
+#: ``|v| / v_s`` below which tanh(v / v_s) is taken as linear: the friction force is off
+#: by ``theta_c (v / v_s)^3 / 3``, below 1e-10 theta_c.
+NEAR_REST = 1e-3
+
+#: Largest RK4 sub-step times the local stiffness ``(theta_v + theta_c / v_s) / theta_m``.
+STIFF_STEP = 0.1
+
+_NEWTON_ITERATIONS = 30
+
+
+def check_inverse_bases(bases, theta):
+    """
+    Validate the basis and gains of a simulated inverse; return its physical gains.
+
+    Parameters
+    ----------
+    bases : sequence of str
+        A subset of :data:`INVERSE_BASES` with ``acceleration``.
+    theta : array_like
+        One gain per basis.
+
+    Returns
+    -------
+    tuple of float
+        ``(theta_v, theta_m, theta_c)``; an absent basis gives 0.
+
+    Raises
+    ------
+    ValueError
+        A basis outside :data:`INVERSE_BASES`, no ``acceleration``, theta not
+        one finite value per basis, ``theta_m <= 0`` or ``theta_c < 0``.
+
+    """
+    bases = tuple(bases)
+    extra = [b for b in bases if b not in INVERSE_BASES]
+    if extra or 'acceleration' not in bases or len(set(bases)) != len(bases):
+        raise ValueError(f'feedforward.inverse simulated needs feedforward.bases from '
+                         f'{", ".join(INVERSE_BASES)} with acceleration, each once; got '
+                         f'{list(bases)}')
+    theta = np.asarray(theta, dtype=float)
+    if theta.shape != (len(bases),) or not np.all(np.isfinite(theta)):
+        raise ValueError(f'feedforward.theta = {theta.tolist()} must be {len(bases)} finite '
+                         f'values, one per basis {list(bases)}')
+    gains = dict(zip(bases, theta.tolist()))
+    out = (gains.get('velocity', 0.0), gains['acceleration'], gains.get('coulomb', 0.0))
+    if out[1] <= 0.0:
+        raise ValueError(f'feedforward.inverse simulated: the acceleration gain (m / Kf) = '
+                         f'{out[1]!r} must be > 0')
+    if out[2] < 0.0:
+        raise ValueError(f'feedforward.inverse simulated: the coulomb gain (F_c / Kf) = '
+                         f'{out[2]!r} must be >= 0')
+    return out
+
+
+def _linear_interval(ts, theta_v, theta_m):
+    """
+    Return ``(decay, e1, e2)`` of ``theta_m v' = u - theta_v v`` over one hold ``ts``.
+
+    ``v(ts) = decay v0 + e1 u / theta_m`` and ``y(ts) - y0 = e1 v0 + e2 u / theta_m``.
+    """
+    c = theta_v / theta_m
+    z = -c * ts
+    if abs(z) < 1e-3:
+        e1 = ts * (1.0 + z / 2.0 + z * z / 6.0 + z ** 3 / 24.0)
+        e2 = ts * ts * (0.5 + z / 6.0 + z * z / 24.0 + z ** 3 / 120.0)
+    else:
+        e1 = ts * math.expm1(z) / z
+        e2 = ts * ts * (math.expm1(z) - z) / (z * z)
+    return math.exp(z), e1, e2
+
+
+def simulated_inverse(r, sample_time, theta, bases=INVERSE_BASES, coulomb_velocity=1e-3):
+    """
+    Position deadbeat input of the rigid body with Coulomb friction for a reference.
+
+    Parameters
+    ----------
+    r : numpy.ndarray
+        Reference [m], shape ``(N,)``, N >= 2; the model starts at rest at ``r_0``.
+    sample_time : float
+        Ts [s], > 0.
+    theta : array_like
+        One gain per basis: ``velocity`` [A s/m], ``acceleration`` [A s^2/m],
+        ``coulomb`` [A] (see :func:`check_inverse_bases`).
+    bases : sequence of str
+        Subset of :data:`INVERSE_BASES`, with ``acceleration``.
+    coulomb_velocity : float
+        Smoothing velocity v_s [m/s], > 0 (used with ``coulomb``).
+
+    Returns
+    -------
+    numpy.ndarray
+        x [A], shape ``(N,)``: ``x_k`` held over ``[t_k, t_k+1]`` brings the model
+        to ``r_k+1``; the last sample holds the model at ``r_N-1``.
+
+    """
+    theta_v, theta_m, theta_c = check_inverse_bases(bases, theta)
+    r = np.asarray(r, dtype=float)
+    if r.ndim != 1 or r.size < 2 or not np.all(np.isfinite(r)):
+        raise ValueError('the reference must be finite, 1-D, with at least 2 samples')
+    ts = float(sample_time)
+    vs = float(coulomb_velocity)
+    if not (math.isfinite(ts) and ts > 0.0):
+        raise ValueError(f'sample_time = {sample_time!r} must be finite and > 0')
+    if theta_c > 0.0 and not (math.isfinite(vs) and vs > 0.0):
+        raise ValueError(f'coulomb_velocity = {coulomb_velocity!r} must be finite and > 0')
+    decay, e1, e2 = _linear_interval(ts, theta_v, theta_m)
+    stiffness = (theta_v + (theta_c / vs if theta_c > 0.0 else 0.0)) / theta_m
+    substeps = max(1, math.ceil(ts * stiffness / STIFF_STEP))
+    h = ts / substeps
+    limit = SATURATED * vs
+    small = NEAR_REST * vs
+    f_decay, f1, f2 = _linear_interval(ts, theta_v + theta_c / vs, theta_m) if theta_c > 0.0 \
+        else (decay, e1, e2)
+    n = r.size
+    out = np.empty(n)
+    targets = r.tolist()[1:] + [float(r[-1])]
+    y, v = float(r[0]), 0.0
+    for k in range(n):
+        step = targets[k] - y
+        if theta_c == 0.0 or abs(v) >= limit:
+            sign = 0.0 if theta_c == 0.0 else math.copysign(1.0, v)
+            x = theta_c * sign + theta_m * (step - e1 * v) / e2
+            v_end = decay * v + e1 * (x - theta_c * sign) / theta_m
+            if theta_c == 0.0 or (v_end * sign >= limit):
+                out[k] = x
+                y, v = targets[k], v_end
+                continue
+        elif abs(v) <= small:
+            # Near rest: tanh(v / v_s) = v / v_s (NEAR_REST), a damping theta_c / v_s.
+            x = theta_m * (step - f1 * v) / f2
+            v_end = f_decay * v + f1 * x / theta_m
+            if abs(v_end) <= small:
+                out[k] = x
+                y, v = targets[k], v_end
+                continue
+        x = theta_c * math.tanh(v / vs) + theta_m * (step - e1 * v) / e2
+        for _ in range(_NEWTON_ITERATIONS):
+            dy, v_end, dy_dx, dv_dx = _rk4_interval(v, x, h, substeps, theta_v, theta_m,
+                                                    theta_c, vs)
+            dx = (step - dy) / dy_dx
+            x += dx
+            if abs(dx) <= 1e-10 * (abs(x) + 1e-6):
+                break  # the last step to first order: its square is below 1e-20
+        out[k] = x
+        y, v = y + dy + dy_dx * dx, v_end + dv_dx * dx
+    return out
+
+
+def _rk4_interval(v, x, h, substeps, theta_v, theta_m, theta_c, vs):
+    """RK4 over one hold interval: ``(y_end - y0, v_end, d y_end / d x, d v_end / d x)``."""
+    inv_m = 1.0 / theta_m
+    tanh = math.tanh
+    dy = 0.0
+    s_y = 0.0  # d dy / d x
+    s_v = 0.0  # d v / d x
+    for _ in range(substeps):
+        # acceleration a(v) and its derivative da/dv; da/dx = inv_m
+        t1 = tanh(v / vs)
+        a1 = (x - theta_v * v - theta_c * t1) * inv_m
+        g1 = -(theta_v + theta_c * (1.0 - t1 * t1) / vs) * inv_m
+        v2 = v + 0.5 * h * a1
+        t2 = tanh(v2 / vs)
+        a2 = (x - theta_v * v2 - theta_c * t2) * inv_m
+        g2 = -(theta_v + theta_c * (1.0 - t2 * t2) / vs) * inv_m
+        v3 = v + 0.5 * h * a2
+        t3 = tanh(v3 / vs)
+        a3 = (x - theta_v * v3 - theta_c * t3) * inv_m
+        g3 = -(theta_v + theta_c * (1.0 - t3 * t3) / vs) * inv_m
+        v4 = v + h * a3
+        t4 = tanh(v4 / vs)
+        a4 = (x - theta_v * v4 - theta_c * t4) * inv_m
+        g4 = -(theta_v + theta_c * (1.0 - t4 * t4) / vs) * inv_m
+        # sensitivities of the stages to x
+        d1 = inv_m + g1 * s_v
+        d2 = inv_m + g2 * (s_v + 0.5 * h * d1)
+        d3 = inv_m + g3 * (s_v + 0.5 * h * d2)
+        d4 = inv_m + g4 * (s_v + h * d3)
+        dy += h * v + h * h / 6.0 * (a1 + a2 + a3)
+        s_y += h * s_v + h * h / 6.0 * (d1 + d2 + d3)
+        v += h / 6.0 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        s_v += h / 6.0 * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
+    return dy, v, s_y, s_v
+
+
+def inverse_jacobian(r, sample_time, theta, bases=INVERSE_BASES, coulomb_velocity=1e-3,
+                     relative_step=1e-6):
+    """
+    Return the simulated inverse and its derivatives with respect to theta.
+
+    Parameters
+    ----------
+    r, sample_time, theta, bases, coulomb_velocity
+        As :func:`simulated_inverse`.
+    relative_step : float
+        Forward-difference step relative to ``|theta_i|`` (absolute
+        ``relative_step`` times the acceleration gain for a zero gain).
+
+    Returns
+    -------
+    x : numpy.ndarray
+        Shape ``(N,)`` [A].
+    jacobian : numpy.ndarray
+        ``dx / dtheta``, shape ``(len(bases), N)``.
+
+    """
+    theta = np.asarray(theta, dtype=float)
+    x = simulated_inverse(r, sample_time, theta, bases, coulomb_velocity)
+    jac = np.empty((theta.size, x.size))
+    floor = abs(theta[list(bases).index('acceleration')]) if 'acceleration' in bases else 1.0
+    for i in range(theta.size):
+        step = relative_step * max(abs(theta[i]), floor)
+        moved = theta.copy()
+        moved[i] += step
+        jac[i] = (simulated_inverse(r, sample_time, moved, bases, coulomb_velocity) - x) / step
+    return x, jac
