@@ -411,7 +411,9 @@ def test_choice_picks_the_generating_class(name):
     assert choice.best == name
     res = choice.as_results()
     assert res['best_model'] == name
-    assert set(res['models']) == {c.name for c in DEFAULT_CANDIDATES}
+    # Without a closed-loop model the simulated inverse is left out, and said so.
+    assert set(res['models']) == {c.name for c in DEFAULT_CANDIDATES if not c.simulated}
+    assert 'left out' in res['model_choice']['criterion']
     for entry in res['models'].values():
         assert {'bases', 'nonlinearity', 'parameters', 'cost', 'cv', 'std'} <= set(entry)
 

@@ -117,7 +117,8 @@ def feedforward_from(values, signal=()):
                            log_slopes=tuple(values['feedforward.log_slopes']),
                            coulomb_velocity=values['feedforward.coulomb_velocity'],
                            preview_samples=values.get('feedforward.preview_samples', 0),
-                           ripple_period=values.get('feedforward.ripple_period', RIPPLE_PERIOD))
+                           ripple_period=values.get('feedforward.ripple_period', RIPPLE_PERIOD),
+                           inverse=values.get('feedforward.inverse', 'bases'))
 
 
 def gains_from(values):

@@ -8,7 +8,11 @@ per trial, at the trial boundary. The basis ``Psi`` (``bases``) and the
 nonlinearity ``h`` (``nonlinearity`` with ``phi`` or ``knots``/``log_slopes``)
 are those of :mod:`wirebonder_ff.core.feedforward_models`; the defaults are the
 paper's ``[velocity, acceleration]`` and ``phi atanh(. / phi)``, computed as
-before (:func:`~wirebonder_ff.core.wiener.wiener_feedforward`).
+before (:func:`~wirebonder_ff.core.wiener.wiener_feedforward`). With
+``inverse`` ``simulated`` the input of h is the simulated inverse of the rigid
+body with Coulomb friction (:mod:`wirebonder_ff.core.simulated_inverse`, a
+Python loop over the samples: about 10 ms for a 0.7 s task at 2 kHz, at the
+trial boundary) instead of ``Psi(r) theta``.
 """
 
 from dataclasses import dataclass
@@ -19,14 +23,18 @@ import numpy as np
 from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
                     RIPPLE_BASES, RIPPLE_PERIOD, validate_bases)
 from .nonlinearity import make_nonlinearity
+from .simulated_inverse import check_inverse_bases, simulated_inverse
 from .wiener import wiener_feedforward
 
-__all__ = ['FEEDFORWARD_MODES', 'FEEDFORWARD_NONLINEARITIES', 'FeedforwardSpec',
-           'MAX_PREVIEW', 'check_feedforward_fields', 'preview', 'compute_feedforward']
+__all__ = ['FEEDFORWARD_MODES', 'FEEDFORWARD_NONLINEARITIES', 'FEEDFORWARD_INVERSES',
+           'FeedforwardSpec', 'MAX_PREVIEW', 'check_feedforward_fields', 'preview',
+           'compute_feedforward']
 
 FEEDFORWARD_MODES = ('none', 'linear', 'wiener', 'ilc')
 #: Values of ``feedforward.nonlinearity`` (the h of mode ``wiener``).
 FEEDFORWARD_NONLINEARITIES = ('atanh', 'algebraic', 'monotone')
+#: Values of ``feedforward.inverse``: x = Psi(r) theta (``bases``) or the simulated inverse.
+FEEDFORWARD_INVERSES = ('bases', 'simulated')
 #: Largest ``feedforward.preview_samples`` [samples].
 MAX_PREVIEW = 100
 
@@ -38,7 +46,7 @@ def _floats(values):
 def check_feedforward_fields(mode='none', theta=(0.0, 0.0), phi=10.0, bases=DEFAULT_BASES,
                              nonlinearity='atanh', knots=(1.0,), log_slopes=(0.0,),
                              coulomb_velocity=COULOMB_VELOCITY, preview_samples=0,
-                             ripple_period=RIPPLE_PERIOD):
+                             ripple_period=RIPPLE_PERIOD, inverse='bases'):
     """
     Validate every feedforward field on its own (not their lengths against each other).
 
@@ -82,6 +90,9 @@ def check_feedforward_fields(mode='none', theta=(0.0, 0.0), phi=10.0, bases=DEFA
             or not 0 <= preview_samples <= MAX_PREVIEW:
         raise ValueError(f'feedforward.preview_samples = {preview_samples!r} must be an '
                          f'integer in 0 .. {MAX_PREVIEW}')
+    if inverse not in FEEDFORWARD_INVERSES:
+        raise ValueError(f'feedforward.inverse = {inverse!r} must be one of '
+                         f'{", ".join(FEEDFORWARD_INVERSES)}')
 
 
 @dataclass(frozen=True)
@@ -115,6 +126,11 @@ class FeedforwardSpec:
         that ``F(theta)`` acts on ``r[k + d + preview_samples]``.
     ripple_period : float
         Period of the ``ripple_sin`` / ``ripple_cos`` bases [m].
+    inverse : str
+        ``bases`` (x = ``Psi(r) theta``) or ``simulated`` (x the simulated inverse
+        of the rigid body with Coulomb friction: bases from velocity,
+        acceleration, coulomb with acceleration, ``theta_m > 0``, ``theta_c >= 0``,
+        h atanh or algebraic, or mode linear).
 
     """
 
@@ -129,13 +145,14 @@ class FeedforwardSpec:
     coulomb_velocity: float = COULOMB_VELOCITY
     preview_samples: int = 0
     ripple_period: float = RIPPLE_PERIOD
+    inverse: str = 'bases'
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
         check_feedforward_fields(self.mode, self.theta, self.phi, self.bases,
                                  self.nonlinearity, self.knots, self.log_slopes,
                                  self.coulomb_velocity, self.preview_samples,
-                                 self.ripple_period)
+                                 self.ripple_period, self.inverse)
         object.__setattr__(self, 'preview_samples', int(self.preview_samples))
         for name in ('theta', 'knots', 'log_slopes'):
             object.__setattr__(self, name, _floats(getattr(self, name)))
@@ -148,6 +165,11 @@ class FeedforwardSpec:
         if self.nonlinearity == 'monotone' and len(self.log_slopes) != len(self.knots):
             raise ValueError(f'feedforward.log_slopes has {len(self.log_slopes)} values but '
                              f'feedforward.knots {len(self.knots)}: one per knot')
+        if self.inverse == 'simulated' and self.mode in ('linear', 'wiener'):
+            check_inverse_bases(self.bases, self.theta)
+            if self.mode == 'wiener' and self.nonlinearity == 'monotone':
+                raise ValueError('feedforward.inverse simulated needs feedforward.nonlinearity '
+                                 'atanh or algebraic (or mode linear), not monotone')
 
     def h(self):
         """Return the :class:`~wirebonder_ff.core.nonlinearity.Nonlinearity` of ``wiener``."""
@@ -225,8 +247,12 @@ def compute_feedforward(spec, r, sample_time, delay_samples=0):
         if not np.all(np.isfinite(f)):
             raise ValueError('feedforward.signal must be finite')
         return f.copy(), 0
-    basis = feedforward_basis(preview(r, delay_samples + spec.preview_samples), sample_time,
-                              spec.bases, spec.coulomb_velocity, spec.ripple_period)
+    ahead = preview(r, delay_samples + spec.preview_samples)
+    if spec.inverse == 'simulated':
+        x = simulated_inverse(ahead, sample_time, spec.theta, spec.bases, spec.coulomb_velocity)
+        return (x, 0) if spec.mode == 'linear' else spec.h()(x)
+    basis = feedforward_basis(ahead, sample_time, spec.bases, spec.coulomb_velocity,
+                              spec.ripple_period)
     if spec.mode == 'linear':
         return feedforward_operator(spec.theta, basis, spec.bases), 0
     if spec.nonlinearity == 'atanh' and not any(b in RIPPLE_BASES for b in spec.bases):

@@ -16,7 +16,10 @@ serves both cases. The same holds for any fixed nonlinearity of
 basis selection of :func:`~wirebonder_ff.core.bases.feedforward_basis`: the
 runner applies ``h`` (e.g. with
 :func:`~wirebonder_ff.core.feedforward_models.model_feedforward`), the update
-only needs ``SP_hat Psi``.
+only needs ``SP_hat Psi``. For a simulated inverse
+(:mod:`wirebonder_ff.core.simulated_inverse`) x is not linear in theta and
+``Psi`` is its Jacobian ``dx / dtheta`` at the first theta (as for the ripple
+rows).
 """
 
 from dataclasses import dataclass, field
@@ -26,6 +29,7 @@ import numpy as np
 
 from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, operator_jacobian,
                     RIPPLE_BASES, RIPPLE_PERIOD)
+from .simulated_inverse import inverse_jacobian
 
 __all__ = ['BasisIlc', 'IlcBfResult', 'run_ilc_bf']
 
@@ -52,19 +56,30 @@ class BasisIlc:
         Period of the ripple bases [m].
     theta0 : array_like, optional
         With ripple bases (whose gains divide the others, so x is not linear in
-        theta) the update uses the Jacobian ``dx / dtheta`` at ``theta0``.
+        theta) or a simulated inverse the update uses the Jacobian ``dx / dtheta``
+        at ``theta0``.
+    inverse : str
+        ``bases`` or ``simulated`` (x the simulated inverse of the rigid body
+        with Coulomb friction).
 
     """
 
     def __init__(self, sp, r, w_relative=1e-8, gain=1.0, bases=DEFAULT_BASES,
-                 coulomb_velocity=COULOMB_VELOCITY, ripple_period=RIPPLE_PERIOD, theta0=None):
+                 coulomb_velocity=COULOMB_VELOCITY, ripple_period=RIPPLE_PERIOD, theta0=None,
+                 inverse='bases'):
         if not (w_relative >= 0.0 and math.isfinite(w_relative)):
             raise ValueError(f'w_relative = {w_relative!r} must be finite and >= 0')
         if not (0.0 < gain <= 1.0):
             raise ValueError(f'gain = {gain!r} must be in (0, 1]')
-        self.basis = feedforward_basis(r, sp.sample_time, bases, coulomb_velocity,
-                                       ripple_period)
-        if any(b in RIPPLE_BASES for b in bases):
+        if inverse == 'simulated':
+            if theta0 is None:
+                raise ValueError('ILC-BF of a simulated inverse needs theta0 (its Jacobian)')
+            self.basis = inverse_jacobian(r, sp.sample_time, theta0, bases,
+                                          coulomb_velocity)[1]
+        else:
+            self.basis = feedforward_basis(r, sp.sample_time, bases, coulomb_velocity,
+                                           ripple_period)
+        if inverse != 'simulated' and any(b in RIPPLE_BASES for b in bases):
             if theta0 is None:
                 raise ValueError('ILC-BF with ripple bases needs theta0 (its Jacobian)')
             self.basis = operator_jacobian(theta0, self.basis, tuple(bases))[1]
@@ -133,7 +148,7 @@ class IlcBfResult:
 
 def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gain=1.0,
                progress=None, bases=DEFAULT_BASES, nonlinearity=None,
-               coulomb_velocity=COULOMB_VELOCITY, ripple_period=RIPPLE_PERIOD):
+               coulomb_velocity=COULOMB_VELOCITY, ripple_period=RIPPLE_PERIOD, inverse='bases'):
     """
     Learn theta over trials with a trial runner.
 
@@ -167,6 +182,8 @@ def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gai
         Smoothing velocity of the ``coulomb`` basis [m/s].
     ripple_period : float
         Period of the ripple bases [m].
+    inverse : str
+        ``bases`` or ``simulated`` (see :class:`BasisIlc`).
 
     Returns
     -------
@@ -175,7 +192,7 @@ def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gai
 
     """
     learner = BasisIlc(sp, r, w_relative, gain, bases, coulomb_velocity, ripple_period,
-                       theta0)
+                       theta0, inverse)
     theta = np.asarray(theta0, dtype=float)
     described = {}
     if nonlinearity is not None:

@@ -211,7 +211,7 @@ class FitSteps:
                             w_relative=self.ilc_bf_w_relative, progress=progress,
                             bases=fit.spec.bases, nonlinearity=fit.nonlinearity,
                             coulomb_velocity=fit.coulomb_velocity,
-                            ripple_period=fit.ripple_period)
+                            ripple_period=fit.ripple_period, inverse=fit.spec.inverse)
         self.ilc_bf[f'model:{fit.spec.name}'] = result
         return result
 

@@ -38,7 +38,7 @@ def model_spec(fit, theta=None):
     common = {'theta': theta, 'bases': fit.spec.bases,
               'coulomb_velocity': fit.coulomb_velocity,
               'preview_samples': int(fit.preview_samples),
-              'ripple_period': fit.ripple_period}
+              'ripple_period': fit.ripple_period, 'inverse': fit.spec.inverse}
     params = fit.nonlinearity.parameters()
     name = fit.nonlinearity.name
     if name == 'identity' or (name in ('atanh', 'algebraic') and params['phi'] is None):
@@ -71,7 +71,8 @@ def controller_parameters(spec):
             'feedforward.log_slopes': list(spec.log_slopes),
             'feedforward.coulomb_velocity': float(spec.coulomb_velocity),
             'feedforward.preview_samples': int(spec.preview_samples),
-            'feedforward.ripple_period': float(spec.ripple_period)}
+            'feedforward.ripple_period': float(spec.ripple_period),
+            'feedforward.inverse': spec.inverse}
 
 
 def restore_models(data):

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 import math
 
 from .bases import BASES, COULOMB_VELOCITY, RIPPLE_PERIOD
-from .feedforward import FEEDFORWARD_MODES, FEEDFORWARD_NONLINEARITIES, MAX_PREVIEW
+from .feedforward import (FEEDFORWARD_INVERSES, FEEDFORWARD_MODES, FEEDFORWARD_NONLINEARITIES,
+                          MAX_PREVIEW)
 from .feedforward_models import DEFAULT_CANDIDATES, parse_candidate
 from .saturation import SATURATION_SHAPES
 
@@ -180,6 +181,10 @@ PARAMETERS = {
            MAX_PREVIEW),
         _p('feedforward.ripple_period', RIPPLE_PERIOD, 'period of the ripple_sin / ripple_cos '
            'bases, acceleration x sin / cos(2 pi r / period) [m]', 1e-6, 1e3),
+        _p('feedforward.inverse', 'bases', 'input x of h: bases (Psi(r) theta) or simulated '
+           '(the sample-by-sample inverse of the rigid body with Coulomb friction of the '
+           'velocity, acceleration, coulomb gains, computed at start_trial)',
+           choices=FEEDFORWARD_INVERSES),
         _p('monitoring.publish', True, 'publish reference, tracking_error, feedforward'),
         _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),
         _p('stall_timeout', 5.0, 'abort a trial when no encoder sample came for this long [s]',
@@ -260,7 +265,8 @@ PARAMETERS = {
         _p('fit.grid_points', 24, 'phi values in the global search of the fit', 2, 1000),
         _p('fit.candidates', [c.name for c in DEFAULT_CANDIDATES], 'feedforward models '
            'fit_wiener fits and chooses from by leave-one-move-out cross-validation: names '
-           'of core/feedforward_models.py CANDIDATES or "[name=]basis+basis:nonlinearity"',
+           'of core/feedforward_models.py CANDIDATES or '
+           '"[name=]basis+basis:nonlinearity[:simulated]"',
            max_length=32, item_check=parse_candidate),
         _p('trial_timeout', 60.0, 'time allowed for one trial [s]', 0.1, 3600.0),
         _p('state_dir', '', 'directory of the persisted learned state; empty = '

@@ -67,7 +67,8 @@ def _check_feedforward(values):
                              values['feedforward.phi'], values['feedforward.bases'],
                              values['feedforward.nonlinearity'], values['feedforward.knots'],
                              values['feedforward.log_slopes'],
-                             values['feedforward.coulomb_velocity'])
+                             values['feedforward.coulomb_velocity'],
+                             inverse=values['feedforward.inverse'])
 
 
 def _check(values):
@@ -295,6 +296,8 @@ class ControllerNode(Node):
                 values['feedforward.nonlinearity'] != 'atanh':
             meta.update(bases=list(values['feedforward.bases']),
                         nonlinearity=values['feedforward.nonlinearity'])
+        if values['feedforward.inverse'] != 'bases':
+            meta['inverse'] = values['feedforward.inverse']
         if values['task.kind'] == 'reference':
             meta['excitation'] = True
         self.servo.begin_trial(r, f, meta)
