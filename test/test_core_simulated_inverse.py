@@ -1,0 +1,290 @@
+"""The simulated inverse of the rigid body with friction, its closed loop and its fit."""
+
+import functools
+import math
+
+import numpy as np
+from numpy.testing import assert_allclose
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.signal import cont2discrete, dlsim
+
+from wirebonder_ff.core import simulated_inverse as si
+from wirebonder_ff.core.closed_loop_model import ClosedLoopModel
+from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec, preview
+from wirebonder_ff.core.feedforward_models import (CANDIDATES, fit_model, ModelFit,
+                                                   parse_candidate, predicted_error)
+from wirebonder_ff.core.ilc_bf import BasisIlc, run_ilc_bf
+from wirebonder_ff.core.model_choice import choose_model
+from wirebonder_ff.core.model_specs import controller_parameters, model_spec
+from wirebonder_ff.core.reference import task_reference
+from wirebonder_ff.core.sensitivity import ProcessSensitivity
+from wirebonder_ff.core.simulated_backend import SimulationBackend
+from wirebonder_ff.core.simulated_inverse import inverse_jacobian, simulated_inverse
+from wirebonder_ff.plant_variants import config_for, variant
+
+TS = 5e-4
+VAC = ('velocity', 'acceleration', 'coulomb')
+# friction_5pct of plant_variants: d/Kf, m/Kf, F_c/Kf [A], v_s [m/s], i_max [A]
+THETA = (0.2, 0.06, 3.583 / 15.0)
+VS = 1e-3
+PHI = 10.0
+NOISE_FREE = {'noise_std': 0.0, 'encoder_resolution': 0.0}
+
+
+@functools.lru_cache(maxsize=None)
+def friction_config():
+    return config_for(variant('friction_5pct'), {'plant_simulator': {'ros__parameters':
+                                                                     NOISE_FREE}})
+
+
+@functools.lru_cache(maxsize=None)
+def task_r():
+    return task_reference(friction_config().task, TS)
+
+
+def _move(distance=0.008, acceleration=75.0):
+    cfg = friction_config()
+    from wirebonder_ff.studies import single_move
+    return task_reference(single_move(cfg.task, distance, acceleration), TS)
+
+
+# ------------------------------------------------------------------- the inverse itself
+
+def test_the_model_driven_by_the_inverse_is_at_the_reference_at_every_sample():
+    # Dense oracle: the friction ODE integrated by solve_ivp (rtol 1e-12) under the ZOH x.
+    r = _move()
+    x = simulated_inverse(r, TS, THETA, VAC, VS)
+    theta_v, theta_m, theta_c = THETA
+
+    def rhs(_t, z, xk):
+        return [z[1], (xk - theta_v * z[1] - theta_c * math.tanh(z[1] / VS)) / theta_m]
+
+    z = [r[0], 0.0]
+    worst = 0.0
+    for k in range(r.size - 1):
+        sol = solve_ivp(rhs, (0.0, TS), z, args=(x[k],), rtol=1e-12, atol=1e-15,
+                        method='DOP853')
+        z = sol.y[:, -1]
+        worst = max(worst, abs(z[0] - r[k + 1]))
+    # RK4 with sub-steps of 0.1 / stiffness: 9e-11 m measured, 0.004 x the noise floor
+    assert worst < 3e-10
+    # and at rest after the move the input is back at zero
+    assert np.all(np.abs(x[-5:]) < 1e-9)
+
+
+def test_without_friction_the_inverse_is_the_exact_zoh_deadbeat():
+    # Closed form: the ZOH discretisation of 1 / (theta_m s^2 + theta_v s) driven by x
+    # puts the position on r at every sample.
+    r = _move(0.012, 45.0)
+    theta = (0.2, 0.06, 0.0)
+    x = simulated_inverse(r, TS, theta, VAC, VS)
+    sys_d = cont2discrete((np.array([[0.0, 1.0], [0.0, -theta[0] / theta[1]]]),
+                           np.array([[0.0], [1.0 / theta[1]]]), np.array([[1.0, 0.0]]),
+                           np.array([[0.0]])), TS, 'zoh')
+    _, y, _ = dlsim(sys_d[:4] + (TS,), x, x0=[r[0], 0.0])
+    assert_allclose(y[1:, 0], r[1:], atol=1e-13 * np.ptp(r))
+    # the velocity and acceleration gains without coulomb row: the same input
+    assert_allclose(simulated_inverse(r, TS, theta[:2], VAC[:2], VS), x, atol=1e-12)
+    # ZOH double integrator: the zero at -1 makes the deadbeat input alternate after a
+    # move start; it is the same sequence the bases' rows smooth over
+    assert np.max(np.abs(np.diff(x, 2))) > 0.1
+
+
+def test_the_closed_forms_of_the_integration_agree_with_the_sub_stepped_rk4(monkeypatch):
+    r = _move()
+    fast = simulated_inverse(r, TS, THETA, VAC, VS)
+    monkeypatch.setattr(si, 'SATURATED', 1e300)   # no saturated closed form
+    monkeypatch.setattr(si, 'NEAR_REST', 0.0)     # no near-rest closed form
+    slow = simulated_inverse(r, TS, THETA, VAC, VS)
+    assert_allclose(fast, slow, atol=2e-8 * np.max(np.abs(slow)))
+
+
+def test_the_jacobian_matches_central_differences():
+    r = _move(0.006, 30.0)
+    x, jac = inverse_jacobian(r, TS, THETA, VAC, VS)
+    assert jac.shape == (3, r.size)
+    for i in range(3):
+        step = 1e-4 * THETA[i]
+        up, down = np.array(THETA), np.array(THETA)
+        up[i] += step
+        down[i] -= step
+        central = (simulated_inverse(r, TS, up, VAC, VS) -
+                   simulated_inverse(r, TS, down, VAC, VS)) / (2 * step)
+        assert_allclose(jac[i], central, atol=1e-4 * np.max(np.abs(central)))
+
+
+@pytest.mark.parametrize('bases, theta, match', [
+    (('velocity', 'jerk'), (0.1, 0.1), 'feedforward.bases'),
+    (('velocity', 'coulomb'), (0.1, 0.1), 'acceleration'),
+    (VAC, (0.2, 0.0, 0.1), 'must be > 0'),
+    (VAC, (0.2, 0.06, -0.1), 'must be >= 0'),
+    (VAC, (0.2, 0.06), 'one per basis'),
+    (VAC, (0.2, math.nan, 0.1), 'finite'),
+])
+def test_bad_models_are_refused(bases, theta, match):
+    with pytest.raises(ValueError, match=match):
+        simulated_inverse(_move(), TS, theta, bases, VS)
+
+
+def test_bad_signals_are_refused():
+    with pytest.raises(ValueError, match='reference'):
+        simulated_inverse(np.array([0.0, math.nan, 0.0]), TS, THETA, VAC, VS)
+    with pytest.raises(ValueError, match='sample_time'):
+        simulated_inverse(_move(), 0.0, THETA, VAC, VS)
+    with pytest.raises(ValueError, match='coulomb_velocity'):
+        simulated_inverse(_move(), TS, THETA, VAC, 0.0)
+
+
+# ------------------------------------------------------------------ the closed loop
+
+def _closed_loop(r=None):
+    cfg = friction_config()
+    backend = SimulationBackend(cfg)
+    r = backend.reference if r is None else r
+    return backend, ClosedLoopModel(r, TS, backend.gains, backend.delay_samples, 0,
+                                    cfg.plant.motor_constant, cfg['controller']['u_max'])
+
+
+def test_the_closed_loop_model_is_the_simulated_trial_bit_for_bit():
+    # Oracle: the offline node set (plant simulator and controller) on the same plant.
+    backend, model = _closed_loop()
+    p = friction_config().plant
+    rng = np.random.default_rng(3)
+    _, f0, _, _ = friction_data()
+    f = f0 + 0.01 * rng.standard_normal(f0.size)  # near the inverse, so that it tracks
+    rec = backend.run(FeedforwardSpec('ilc', signal=tuple(f)))
+    assert not rec.meta.get('aborted') and rec.e.size == f.size
+    kf = p.motor_constant
+    e = model.error(f, (p.damping / kf, p.mass / kf, p.friction_coulomb / kf), VAC,
+                    p.friction_smoothing_velocity, p.i_max)
+    assert np.array_equal(e, rec.e)
+
+
+def test_the_closed_loop_model_validates_its_fields():
+    backend, _ = _closed_loop()
+    for kwargs, match in (({'reference': [0.0]}, 'reference'),
+                          ({'sample_time': -1.0}, 'sample_time'),
+                          ({'loop_delay': 1.5}, 'loop_delay'),
+                          ({'motor_constant': 0.0}, 'motor_constant'),
+                          ({'u_max': 0.0}, 'u_max')):
+        args = {'reference': backend.reference, 'sample_time': TS, 'gains': backend.gains,
+                **kwargs}
+        with pytest.raises(ValueError, match=match):
+            ClosedLoopModel(**args)
+    _, model = _closed_loop()
+    with pytest.raises(ValueError, match='as long'):
+        model.error(np.zeros(3), THETA, VAC, VS, PHI)
+
+
+# ---------------------------------------------------------------------- the fit
+
+@functools.lru_cache(maxsize=None)
+def friction_data():
+    """f that tracks the friction plant (its truth's inverse), as the learner sees it."""
+    cfg = friction_config()
+    backend, model = _closed_loop()
+    d = backend.delay_samples
+    sp = ProcessSensitivity.from_models(cfg.nominal_model, backend.gains, d)
+    r_fit = preview(backend.reference, d)
+    x = simulated_inverse(r_fit, TS, THETA, VAC, VS)
+    f = PHI * np.arctanh(x / PHI)
+    return sp, f, r_fit, model
+
+
+def test_the_output_error_fit_recovers_the_plant():
+    sp, f, r_fit, model = friction_data()
+    fit = fit_model(sp, f, r_fit, CANDIDATES['inverse'], closed_loop=model)
+    assert_allclose(fit.theta, THETA, rtol=2e-4)
+    assert fit.theta[1] == pytest.approx(THETA[1], rel=1e-5)
+    assert fit.nonlinearity.parameters()['phi'] == pytest.approx(PHI, rel=1e-4)
+    assert fit.coulomb_velocity == pytest.approx(VS, rel=1e-2)
+    assert set(fit.std) == {'theta', 'coulomb_velocity', 'phi'}
+    # its predicted error is the closed loop's error of f: tiny at the optimum
+    e = predicted_error(fit, sp, f, r_fit, model)
+    assert np.sqrt(np.mean(e ** 2)) < 1e-9
+    # the coulomb rows on the same data leave far more (the friction within a sample)
+    rows = fit_model(sp, f, r_fit, CANDIDATES['coulomb'])
+    e_rows = predicted_error(rows, sp, f, r_fit, model)
+    assert np.sqrt(np.mean(e_rows ** 2)) > 10 * np.sqrt(np.mean(e ** 2))
+    with pytest.raises(ValueError, match='closed-loop model'):
+        fit_model(sp, f, r_fit, CANDIDATES['inverse'])
+
+
+def test_the_choice_takes_the_inverse_on_friction_and_round_trips():
+    sp, f, r_fit, model = friction_data()
+    choice = choose_model(sp, f, r_fit, ('paper', 'coulomb', 'inverse'), closed_loop=model)
+    assert choice.best == 'inverse'
+    fit = choice.best_fit
+    assert fit.cv['significant'] and fit.cv['relative'] < choice.fits['coulomb'].cv['relative']
+    entry = fit.as_dict()
+    assert entry['inverse'] == 'simulated'
+    back = ModelFit.from_dict('inverse', entry)
+    assert back.spec == fit.spec
+    f1, _ = fit.feedforward(r_fit, TS)
+    f2, _ = back.feedforward(r_fit, TS)
+    assert np.array_equal(f1, f2)
+    # the controller runs the same feedforward from its parameters
+    spec = model_spec(fit)
+    assert spec.inverse == 'simulated'
+    assert controller_parameters(spec)['feedforward.inverse'] == 'simulated'
+    f3, _ = compute_feedforward(spec, model.reference, TS, model.loop_delay)
+    assert np.array_equal(f3, f1)
+
+
+def test_without_friction_in_the_chosen_rows_the_inverse_is_not_fitted():
+    sp, _, r_fit, model = friction_data()
+    theta = (0.2, 0.06)
+    f, _ = compute_feedforward(FeedforwardSpec('wiener', theta=theta, phi=9.0), r_fit, TS)
+    choice = choose_model(sp, f, r_fit, ('paper', 'coulomb', 'inverse'), closed_loop=model)
+    assert choice.best == 'paper' and 'inverse' not in choice.fits
+    assert 'not fitted' in choice.criterion
+
+
+def test_the_specs_and_parameters_of_a_simulated_inverse_are_checked():
+    assert parse_candidate('velocity+acceleration+coulomb:atanh:simulated').simulated
+    for bad in ('velocity+acceleration+jerk:atanh:simulated',
+                'velocity+acceleration:monotone:simulated',
+                'velocity+acceleration:atanh:exact'):
+        with pytest.raises(ValueError):
+            parse_candidate(bad)
+    with pytest.raises(ValueError, match='feedforward.inverse'):
+        FeedforwardSpec('wiener', theta=THETA, bases=VAC, inverse='exact')
+    with pytest.raises(ValueError, match='monotone'):
+        FeedforwardSpec('wiener', theta=THETA, bases=VAC, nonlinearity='monotone',
+                        inverse='simulated')
+    with pytest.raises(ValueError, match='acceleration'):
+        FeedforwardSpec('wiener', theta=(0.1,), bases=('velocity',), inverse='simulated')
+    # mode linear runs x itself
+    spec = FeedforwardSpec('linear', theta=THETA, bases=VAC, inverse='simulated',
+                           coulomb_velocity=VS)
+    f, clipped = compute_feedforward(spec, task_r(), TS, 2)
+    assert clipped == 0
+    assert np.array_equal(f, simulated_inverse(preview(task_r(), 2), TS, THETA, VAC, VS))
+
+
+# ------------------------------------------------------------------------- ILC-BF
+
+def test_ilc_bf_of_the_inverse_corrects_a_mass_error_on_the_friction_plant():
+    # Real trials of the offline node set; the model starts 1 % heavy.
+    cfg = friction_config()
+    backend = SimulationBackend(cfg)
+    r = _move(0.012, 45.0)
+    from wirebonder_ff.studies import single_move
+    backend.set_task(single_move(cfg.task, 0.012, 45.0))
+    d = backend.delay_samples
+    sp = ProcessSensitivity.from_models(cfg.nominal_model, backend.gains, d)
+    theta0 = np.array(THETA) * (1.0, 1.01, 1.0)
+
+    def runner(theta):
+        spec = FeedforwardSpec('wiener', theta=tuple(theta), phi=PHI, bases=VAC,
+                               coulomb_velocity=VS, inverse='simulated')
+        return backend.run(spec)
+
+    with pytest.raises(ValueError, match='theta0'):
+        BasisIlc(sp, preview(r, d), bases=VAC, inverse='simulated')
+    result = run_ilc_bf(runner, sp, preview(r, d), theta0, 7, phi=PHI, bases=VAC,
+                        coulomb_velocity=VS, inverse='simulated')
+    # measured: 6.6e-6, 3.9e-6, 9.2e-7, 1.7e-7, 1.0e-7, 1.7e-8, 3.4e-9 m
+    assert result.rms_error[-1] < 2e-3 * result.rms_error[0]
+    assert result.theta[1] == pytest.approx(THETA[1], rel=1e-4)
