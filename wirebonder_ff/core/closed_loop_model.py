@@ -18,8 +18,10 @@ the Hammerstein plant of the learner's model class (``phi tanh(u / phi)``, or
 the algebraic sigmoid, then the rigid body with Coulomb friction
 ``theta_c tanh(v / v_s)``, the drive's delay) in the loop with the controller's
 own PID (the same discrete filter, the loop delay), driven by the reference and
-f_NOILC. If the model is right, f_NOILC makes it track r as it made the stage:
-the simulated error ``e_model`` is the cost (output error in closed loop). The
+f_NOILC. If the model is right, it tracks r under f_NOILC as the stage did:
+the misfit ``e_model - e_measured`` (the measured error of the trial of f_NOILC,
+corrected for late commands; zero when unknown) is the cost, output error in
+closed loop (:meth:`ClosedLoopModel.misfit`). The
 plant is :class:`~wirebonder_ff.core.plant.HammersteinPlant` with the model's
 parameters (noise and quantisation off): the learner's model class, not the
 simulated machine's truth, which never enters.
@@ -67,6 +69,9 @@ class ClosedLoopModel:
         scales the model's mass and forces together.
     u_max : float
         The controller's current limit [A] (``inf``: none).
+    measured : numpy.ndarray or None
+        The error the trial of f_NOILC had [m], shape ``(N,)``; None: zero (a
+        converged NOILC's error is the noise).
 
     """
 
@@ -77,6 +82,7 @@ class ClosedLoopModel:
     drive_delay: int = 0
     motor_constant: float = 1.0
     u_max: float = math.inf
+    measured: object = None
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
@@ -96,6 +102,12 @@ class ClosedLoopModel:
             raise ValueError(f'motor_constant = {self.motor_constant!r} must be finite and > 0')
         if not self.u_max > 0.0:
             raise ValueError(f'u_max = {self.u_max!r} must be > 0')
+        if self.measured is not None:
+            e = np.asarray(self.measured, dtype=float)
+            if e.shape != r.shape or not np.all(np.isfinite(e)):
+                raise ValueError('the measured error must be finite and as long as the '
+                                 'reference')
+            object.__setattr__(self, 'measured', e)
 
     def plant_parameters(self, theta, bases, coulomb_velocity, phi, nonlinearity='atanh'):
         """
@@ -171,3 +183,13 @@ class ClosedLoopModel:
             u = u_max if u > u_max else (-u_max if u < -u_max else u)
             y = advance(push(u))
         return out
+
+    def misfit(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity='atanh'):
+        """
+        Return the simulated minus the measured error of the trial [m] (the output error).
+
+        Parameters are those of :meth:`error`; without ``measured`` this is the
+        simulated error itself.
+        """
+        e = self.error(feedforward, theta, bases, coulomb_velocity, phi, nonlinearity)
+        return e if self.measured is None else e - self.measured

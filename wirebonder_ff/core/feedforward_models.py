@@ -719,7 +719,7 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
 
     def fun(p):
         theta, vs, phi = split(p)
-        e = closed_loop.error(f_target, theta, spec.bases, vs, phi, spec.nonlinearity)[select]
+        e = closed_loop.misfit(f_target, theta, spec.bases, vs, phi, spec.nonlinearity)[select]
         return e * scale if wsel is None else e * wsel * scale
 
     sol = least_squares(fun, np.clip(p0, lo, hi), bounds=(lo, hi), method='trf',
@@ -771,7 +771,8 @@ def predicted_error(fit, sp, f_target, r, closed_loop=None, margin=DOMAIN_MARGIN
     -------
     numpy.ndarray
         ``SP_hat (f_NOILC - f)`` for a model of rows; for a ``simulated`` model the
-        output error of its closed loop driven by f_NOILC (what it fits) [m],
+        misfit of its closed loop driven by f_NOILC, simulated minus measured error
+        (what it fits, :meth:`~.closed_loop_model.ClosedLoopModel.misfit`) [m],
         shape ``(N,)``. A window of it is the held-out cost of cross-validation.
 
     """
@@ -780,7 +781,7 @@ def predicted_error(fit, sp, f_target, r, closed_loop=None, margin=DOMAIN_MARGIN
             raise ValueError(f'model {fit.spec.name}: its predicted error needs the '
                              'closed-loop model')
         phi = fit.nonlinearity.parameters().get('phi')
-        return closed_loop.error(f_target, fit.theta, fit.spec.bases, fit.coulomb_velocity,
+        return closed_loop.misfit(f_target, fit.theta, fit.spec.bases, fit.coulomb_velocity,
                                  phi, fit.spec.nonlinearity)
     f, _ = fit.feedforward(r, sp.sample_time, margin)
     return sp.apply(np.asarray(f_target, dtype=float) - f)

@@ -85,6 +85,7 @@ class _NoilcRun:
     rms: list = field(default_factory=list)
     best_rms: float = math.inf  # of the error corrected for late commands [m]
     best_f: object = None
+    best_e: object = None  # the corrected error of the trial of best_f [m]
     last_judged: object = None  # rms of the last learned trial, corrected [m], or None
     rollbacks: int = 0
     skipped: int = 0
@@ -232,6 +233,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         self.reference = None
         self.task_id = None
         self.feedforward = None      # f of the last NOILC trial [A]
+        self.feedforward_error = None  # its error, corrected for late commands [m]
         self.next_feedforward = None  # f after the last update [A]
         self.noilc_rms = []
         self.wiener = None
@@ -263,6 +265,8 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         """
         arrays = {'reference': self.reference, 'feedforward': self.feedforward,
                   'next_feedforward': self.next_feedforward}
+        if self.feedforward_error is not None:
+            arrays['feedforward_error'] = self.feedforward_error
         ident = None
         if self.identification is not None:
             arrays['identification_frf'], ident = identification_state(self.identification)
@@ -293,7 +297,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
 
         """
         ref = arrays.get('reference')
-        for name in ('feedforward', 'next_feedforward'):
+        for name in ('feedforward', 'next_feedforward', 'feedforward_error'):
             sig = arrays.get(name)
             if sig is not None and (ref is None or sig.shape != ref.shape or sig.ndim != 1):
                 raise ValueError(f'state: {name} does not match the stored reference')
@@ -301,6 +305,9 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         self.reference = ref
         self.feedforward = arrays.get('feedforward')
         self.next_feedforward = arrays.get('next_feedforward')
+        # An older file has no error of the f_NOILC trial: the output-error fits then
+        # take the trial as tracking perfectly (the error of a converged NOILC).
+        self.feedforward_error = arrays.get('feedforward_error')
         self.task_id = header.get('task_id')
         self.learned_under = header.get('learned_under')
         if self.learned_under is not None and not isinstance(self.learned_under, dict):
@@ -462,6 +469,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         ltv, slope = self._ltv_model(run, rec)
         error = corrected_error(rec, run.sp if ltv is None else
                                 ltv.along(rec.y, run.sp.sample_time, slope))
+        self.feedforward_error = error.copy()
         late = bool(np.any(rec.u_applied != rec.u))
         judged = _rms(error) if late else rec.rms_error
         run.last_judged = judged
@@ -479,7 +487,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
             run.report(j, rec)
             return
         if judged < run.best_rms:
-            run.best_rms, run.best_f = judged, rec.f.copy()
+            run.best_rms, run.best_f, run.best_e = judged, rec.f.copy(), error.copy()
         elif judged - doubt > self.divergence_factor * run.best_rms:
             run.report(j, rec)
             what = 'rms corrected for late commands' if late else 'rms'
@@ -639,7 +647,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
     def _roll_back(self, run, j, why):
         """Go back to the best f and raise wf_relative tenfold; stop after max_rollbacks."""
         run.rollbacks += 1
-        self.feedforward = run.best_f
+        self.feedforward, self.feedforward_error = run.best_f, run.best_e
         self.next_feedforward = run.f = run.best_f
         run.predicted = None  # SP_hat predicted the rolled-back f's error
         if run.rollbacks > self.max_rollbacks:
@@ -660,6 +668,7 @@ class FeedforwardLearner(MachineSteps, FitSteps):
         if run.best_f is not None and last is not None and last > 1.1 * run.best_rms and \
                 math.isfinite(self.divergence_factor):
             self.feedforward = run.best_f  # what is fitted: the f of the best trial
+            self.feedforward_error = run.best_e
             self.events.append(f'kept the f of the best trial (rms {run.best_rms:.3g} m) as '
                                'the NOILC result; the last trial had '
                                f'{last:.3g} m')

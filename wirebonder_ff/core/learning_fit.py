@@ -28,7 +28,14 @@ from .model_specs import model_spec
 from .trials import TrialRecord
 from .wiener import fit_linear, fit_wiener
 
-__all__ = ['FitSteps']
+__all__ = ['FitSteps', 'SIMULATED_CONVERGENCE']
+
+#: A simulated inverse is fitted only when NOILC's best rms is within this factor of its
+#: trial-to-trial noise estimate: its output error compares the model's trial with the
+#: measured one, which before convergence carries what the previous trial left (a
+#: friction stage creeping at the start, the integrator), not in the model. Measured on a
+#: 3-move task at 30 x the noise: fitted m/Kf 1.2e-3 off, worse than the Coulomb rows.
+SIMULATED_CONVERGENCE = 3.0
 
 
 class FitSteps:
@@ -66,10 +73,16 @@ class FitSteps:
         try:
             finite = [v for v in self.noilc_rms if math.isfinite(v)]
             noise = min(finite) if finite else None  # NOILC's best rms, from the trials
+            converged = noise is None or self.noise_rms is None or \
+                noise <= SIMULATED_CONVERGENCE * self.noise_rms
+            loop = self.closed_loop_model(backend_sample_time, gains, delay_samples) \
+                if converged else None
+            why = '' if converged else (
+                f'NOILC not converged: best rms {noise:.3g} m > {SIMULATED_CONVERGENCE:g} x '
+                f'its noise estimate {self.noise_rms:.3g} m')
             self.models = choose_model(sp, self.feedforward, r, self.candidates,
-                                       noise_rms=noise,
-                                       closed_loop=self.closed_loop_model(
-                                           backend_sample_time, gains, delay_samples))
+                                       noise_rms=noise, closed_loop=loop,
+                                       simulated_reason=why)
         except ValueError as err:  # e.g. a one-move task: nothing to cross-validate on
             if 'cross-validation' not in str(err):
                 raise
@@ -85,10 +98,12 @@ class FitSteps:
         Return the loop of the last NOILC trials as the model sees it (output-error fits).
 
         The task's reference, the feedback gains, the loop delay, the nominal
-        drive delay and motor constant (:class:`~.closed_loop_model.ClosedLoopModel`).
+        drive delay and motor constant, and the measured error of the f_NOILC trial
+        (:class:`~.closed_loop_model.ClosedLoopModel`).
         """
         return ClosedLoopModel(self.reference, sample_time, gains, delay_samples,
-                               self.drive_preview, self.nominal_model.motor_constant)
+                               self.drive_preview, self.nominal_model.motor_constant,
+                               measured=self.feedforward_error)
 
     @property
     def drive_preview(self):

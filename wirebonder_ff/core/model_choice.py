@@ -128,7 +128,8 @@ class ModelChoice:
 
 def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
                  tie=TIE_TOLERANCE, margin=DOMAIN_MARGIN, progress=None,
-                 level=SIGNIFICANCE, noise_rms=None, closed_loop=None):
+                 level=SIGNIFICANCE, noise_rms=None, closed_loop=None,
+                 simulated_reason=''):
     """
     Fit every candidate and choose one by cross-validation over the moves.
 
@@ -192,6 +193,8 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
         misjudges what friction does within a sample; see
         :mod:`~wirebonder_ff.core.closed_loop_model`). Without it such
         candidates are left out (said in ``criterion``).
+    simulated_reason : str
+        Why there is no closed-loop model, for ``criterion``.
 
     Returns
     -------
@@ -277,8 +280,8 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
     if not_fitted:
         criterion += f'; not fitted (no Coulomb friction chosen): {", ".join(not_fitted)}'
     if left_out:
-        criterion += (f'; left out (no closed-loop model for their output error): '
-                      f'{", ".join(left_out)}')
+        why = simulated_reason or 'no closed-loop model for their output error'
+        criterion += f'; left out ({why}): {", ".join(left_out)}'
     return ModelChoice(fits=fits, best=best, folds=folds, tie=float(tie), criterion=criterion)
 
 
