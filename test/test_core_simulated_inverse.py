@@ -181,7 +181,7 @@ def test_the_closed_loop_model_validates_its_fields():
 
 @functools.lru_cache(maxsize=None)
 def friction_data():
-    """f that tracks the friction plant (its truth's inverse), as the learner sees it."""
+    """Return the f that tracks the friction plant (its truth's inverse), as the learner."""
     cfg = friction_config()
     backend, model = _closed_loop()
     d = backend.delay_samples

@@ -22,8 +22,9 @@ pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
 # The default training task: NOILC reaches 1.4 x the noise floor in 15 trials on this stage
 # (on a 3-move task 6 x in 20, and the inverse is not fitted before convergence).
-TRAINING_TASK = {'task.distances': [0.01] * 5, 'task.accelerations': [20.0, 35.0, 50.0, 65.0, 80.0],
-                 'task.dwell': 0.02, 'task.lead': 0.01, 'task.settle': 0.1}
+TRAINING_TASK = {'task.distances': [0.01] * 5,
+                 'task.accelerations': [20.0, 35.0, 50.0, 65.0, 80.0], 'task.dwell': 0.02,
+                 'task.lead': 0.01, 'task.settle': 0.1}
 PLANT = {'friction.coulomb': 3.6}
 CANDIDATES = ['paper', 'coulomb', 'inverse']
 FF = ['feedforward.mode', 'feedforward.bases', 'feedforward.theta', 'feedforward.nonlinearity',

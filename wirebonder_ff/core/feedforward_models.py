@@ -782,6 +782,6 @@ def predicted_error(fit, sp, f_target, r, closed_loop=None, margin=DOMAIN_MARGIN
                              'closed-loop model')
         phi = fit.nonlinearity.parameters().get('phi')
         return closed_loop.misfit(f_target, fit.theta, fit.spec.bases, fit.coulomb_velocity,
-                                 phi, fit.spec.nonlinearity)
+                                  phi, fit.spec.nonlinearity)
     f, _ = fit.feedforward(r, sp.sample_time, margin)
     return sp.apply(np.asarray(f_target, dtype=float) - f)
