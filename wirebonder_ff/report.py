@@ -146,7 +146,9 @@ def _model_rows(results):
     for name, m in results.get('models', {}).items():
         cv = m.get('cv', {})
         rows.append((name + (' (best)' if name == results.get('best_model') else ''),
-                     '+'.join(m['bases']), m['nonlinearity'], str(m['n_parameters']),
+                     '+'.join(m['bases']) + (' (simulated inverse)' if m.get('inverse') ==
+                                             'simulated' else ''),
+                     m['nonlinearity'], str(m['n_parameters']),
                      f'{m["relative_cost"]:.3e}', _shown(cv.get('relative'), 'ratio'),
                      _shown(m['extrapolation_rms'], 'rms'),
                      _shown(m['extrapolation_over_linear'], 'ratio'),
@@ -155,6 +157,7 @@ def _model_rows(results):
     return rows
 
 
+# The cost of a simulated inverse is its closed loop's output error (not through SP_hat).
 _MODEL_HEADER = ('model', 'bases', 'h', 'parameters', 'cost K / ||SP f||^2', 'cross-validated',
                  'extrapolation rms', '/ linear', '/ noise floor', 'spread of theta_acc')
 

@@ -670,6 +670,7 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
         raise ValueError(f'model {spec.name}: the closed-loop model has '
                          f'{closed_loop.reference.size} samples, the data {r.size}')
     estimate_vs = 'coulomb' in spec.bases and spec.coulomb_velocity == 0.0
+    origin = 'the given fit' if start is not None else 'the fit of the same bases as rows'
     if start is None:
         # The same bases as rows of the reference: theta, phi and v_s to start from.
         start = fit_model(sp, f_target, r, replace(spec, inverse='bases'), weights,
@@ -745,7 +746,7 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
                     cost=cost_scaled / scale ** 2, relative_cost=cost_scaled * (
                         1.0 / scale ** 2) / max(energy, 1e-300),
                     std=std, clipped=int(clipped), coulomb_velocity=float(vs),
-                    grid={'evaluations': int(sol.nfev), 'start': start.spec.name})
+                    grid={'evaluations': int(sol.nfev), 'start': origin})
 
 
 def predicted_error(fit, sp, f_target, r, closed_loop=None, margin=DOMAIN_MARGIN):
