@@ -148,7 +148,9 @@ def test_bad_arguments(tmp_path, capsys):
 def test_models_and_best_model(run):
     results = run[2]
     models, best = results['models'], results['best_model']
-    assert list(models) == [c.name for c in DEFAULT_CANDIDATES]  # fit.candidates default
+    # fit.candidates default; the simulated inverses only with Coulomb friction chosen
+    assert list(models) == [c.name for c in DEFAULT_CANDIDATES if not c.simulated]
+    assert 'not fitted (no Coulomb friction chosen)' in results['model_choice']['criterion']
     assert best in models
     for name, m in models.items():
         assert len(m['parameters']['theta']) == len(m['bases']), name

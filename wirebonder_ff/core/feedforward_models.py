@@ -162,25 +162,30 @@ CANDIDATES = {
     'monotone8': ModelSpec('monotone8', _VA, 'monotone', knots=8),
     'jerk': ModelSpec('jerk', _VA + ('jerk',), 'atanh'),
     'flex': ModelSpec('flex', _VA + ('jerk', 'snap'), 'atanh'),
+    'coulomb_flex': ModelSpec('coulomb_flex', _VAC + ('jerk', 'snap'), 'atanh', **_EST),
     'ripple': ModelSpec('ripple', _VA + RIPPLE_BASES, 'atanh'),
     'full': ModelSpec('full', _VAC + ('jerk', 'snap') + RIPPLE_BASES, 'algebraic', **_EST),
     'inverse': ModelSpec('inverse', _VAC, 'atanh', inverse='simulated', **_EST),
+    'inverse_algebraic': ModelSpec('inverse_algebraic', _VAC, 'algebraic', inverse='simulated',
+                                   **_EST),
 }
 
 #: The default ``fit.candidates``: the paper's model, the linear one it replaces, one model
 #: per deviation of the plant from it (Coulomb friction; a saturation that is not a tanh;
 #: a current-loop lag: jerk; a flexible mode: jerk and snap, the rigid-plus-mode inverse
 #: ``m (a + 2 zeta / w j + snap / w^2)``; a force ripple: the rigid rows divided by
-#: ``1 + c . (sin, cos)(2 pi r / P)``, P estimated from the data), all at once, and the
-#: learned monotone inverse (4 knots with Coulomb friction, 8 without) for a saturation of
-#: no known shape, and the simulated inverse of the rigid body with Coulomb friction
-#: (``inverse``: what the friction does within the sample of a move start, which no row
-#: of the reference expresses). On the rigid stage jerk and snap only fit f_NOILC's own
-#: small systematic errors: the choice rule (significance, noise tie) keeps them out.
+#: ``1 + c . (sin, cos)(2 pi r / P)``, P estimated from the data), friction with a mode
+#: (``coulomb_flex``: 9.7 x the floor on 3 % with 550 Hz, where ``coulomb`` gave 56 x), all
+#: at once, the learned monotone inverse (4 knots with Coulomb friction, 8 without) for a
+#: saturation of no known shape, and the simulated inverse of the rigid body with Coulomb
+#: friction (``inverse``, ``inverse_algebraic``: what the friction does within the sample of
+#: a move start, which no row of the reference expresses). On the rigid stage jerk and snap
+#: only fit f_NOILC's own small systematic errors: the choice rule (significance, noise
+#: tie) keeps them out.
 DEFAULT_CANDIDATES = tuple(CANDIDATES[k] for k in
                            ('paper', 'linear', 'coulomb', 'algebraic', 'coulomb_algebraic',
-                            'coulomb_monotone', 'monotone8', 'jerk', 'flex', 'ripple', 'full',
-                            'inverse'))
+                            'coulomb_monotone', 'monotone8', 'jerk', 'flex', 'coulomb_flex',
+                            'ripple', 'full', 'inverse', 'inverse_algebraic'))
 
 
 def parse_candidate(text):
@@ -657,7 +662,10 @@ def _fit_monotone(prob, spec, f_target, r, weights, theta_lin, best, grid_points
 
 
 #: Largest trust-region evaluations of the output-error fit (each a closed-loop trial).
-SIMULATED_EVALUATIONS = 40
+SIMULATED_EVALUATIONS = 20
+
+#: The output-error fit keeps v_s within this factor of the start's (the rows' estimate).
+VS_FACTOR = 3.0
 
 
 def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margin, closed_loop,
@@ -685,6 +693,9 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
     vs0 = start.coulomb_velocity if 'coulomb' in spec.bases else COULOMB_VELOCITY
     vs_lo, vs_hi = SHAPE_RANGES['coulomb_velocity']
     vs0 = min(max(vs0, vs_lo), vs_hi)
+    # Within a factor of VS_FACTOR of the rows' estimate: a smaller v_s costs sub-steps
+    # (the model plant integrates F_c / (m v_s)), and the rows find v_s to about 20 %.
+    vs_lo, vs_hi = max(vs_lo, vs0 / VS_FACTOR), min(vs_hi, vs0 * VS_FACTOR)
     index = {b: i for i, b in enumerate(spec.bases)}
     theta0[index['acceleration']] = max(theta0[index['acceleration']], 1e-9)
     lower = np.full(theta0.size, -np.inf)

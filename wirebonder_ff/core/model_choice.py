@@ -20,8 +20,8 @@ from .feedforward_models import (_peak_of, DEFAULT_CANDIDATES, fit_model, parse_
                                  predicted_error)
 from .wiener import _validate_fit_data, DOMAIN_MARGIN
 
-__all__ = ['TIE_TOLERANCE', 'SIGNIFICANCE', 'NOISE_TIE', 'move_windows', 'ModelChoice',
-           'choose_model', 'significance']
+__all__ = ['TIE_TOLERANCE', 'SIGNIFICANCE', 'NOISE_TIE', 'ADEQUACY', 'move_windows',
+           'ModelChoice', 'choose_model', 'significance']
 
 
 #: Relative tie of the cross-validated cost within which fewer parameters win.
@@ -29,6 +29,13 @@ TIE_TOLERANCE = 0.05
 
 #: Two-sided level of the jackknife t test of every basis beyond the paper's.
 SIGNIFICANCE = 0.95
+
+#: A simulated inverse is admissible only when its held-out misfit (simulated minus
+#: measured error) has an rms within this factor of NOILC's best rms: its model explains
+#: the trial to the noise. Measured: 1.00-1.04 x the noise floor on the friction plants,
+#: 436-483 x on the combined ones (no ripple, mode or lag in the model); a 3 % friction
+#: plant with a 2 % ripple chose it without the test (143 x the floor on the new tasks).
+ADEQUACY = 2.0
 
 #: Absolute tie: held-out costs within this fraction of the mean square NOILC error per
 #: sample of the lowest one tie (an excess error below the noise is no reason for a
@@ -192,7 +199,10 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
         held-out move, in place of ``SP_hat (f_NOILC - f)`` there, which
         misjudges what friction does within a sample; see
         :mod:`~wirebonder_ff.core.closed_loop_model`). Without it such
-        candidates are left out (said in ``criterion``).
+        candidates are left out (said in ``criterion``). A simulated candidate
+        is admissible only when the models of rows choose Coulomb friction and
+        its held-out misfit rms (``cv['misfit_rms']``) is within
+        :data:`ADEQUACY` x ``noise_rms`` (``cv['adequate']``).
     simulated_reason : str
         Why there is no closed-loop model, for ``criterion``.
 
@@ -239,6 +249,21 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
                 not_fitted.append(spec.name)
                 continue
         fit = fit_model(sp, f_target, r, spec, margin=margin, closed_loop=closed_loop)
+        if spec.simulated and noise_rms is not None:
+            misfit = math.sqrt(fit.cost / r.size)
+            if misfit > ADEQUACY * float(noise_rms):
+                # Not even the trial it was fitted to does the model explain: no folds (each
+                # would spend its evaluations in vain), not admissible.
+                fit.cv = {'cost': float(fit.cost), 'relative': float(fit.cost) / energy,
+                          'fold_costs': [], 'extrapolation_fold': extrapolation,
+                          'extrapolation_relative': None, 'theta_spread': [],
+                          'theta_t': [], 't_critical': None, 'significant': False,
+                          'misfit_rms': misfit, 'adequate': False,
+                          'folds': 'skipped: the in-sample misfit is beyond the adequacy'}
+                fits[spec.name] = fit
+                if progress is not None:
+                    progress(spec.name, fit)
+                continue
         # The folds refit theta and h with the basis scales estimated on all the data
         # (the Coulomb smoothing, the ripple period): one search per model, not per fold.
         fixed = replace(spec, coulomb_velocity=fit.coulomb_velocity,
@@ -262,6 +287,11 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
                   'extrapolation_relative': held[extrapolation] / energy,
                   'theta_spread': spread,
                   **significance(fit.theta, fold_theta, spec.bases, level)}
+        if spec.simulated:
+            held_samples = sum(b - a for a, b in folds)
+            misfit = math.sqrt(float(sum(held)) / held_samples)
+            fit.cv['misfit_rms'] = misfit
+            fit.cv['adequate'] = noise_rms is None or misfit <= ADEQUACY * float(noise_rms)
         fits[spec.name] = fit
         if progress is not None:
             progress(spec.name, fit)
@@ -275,8 +305,8 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
                       f'({float(noise_rms):.3g} m rms) of it')
     if simulated:
         criterion += ('; a simulated inverse (its cost the output error of its closed loop) '
-                      'only when the models of rows choose Coulomb friction, and then when its '
-                      'cross-validated cost is within the rule')
+                      'only when the models of rows choose Coulomb friction, its held-out '
+                      f'misfit within {ADEQUACY:g} x the NOILC rms, and then by the same rule')
     if not_fitted:
         criterion += f'; not fitted (no Coulomb friction chosen): {", ".join(not_fitted)}'
     if left_out:
@@ -299,7 +329,8 @@ def _best(fits, tie, slack=0.0):
         best_rows = _best(rows, tie, slack) if rows else None
         if best_rows is None or 'coulomb' not in fits[best_rows].spec.bases:
             return best_rows if best_rows is not None else next(iter(fits))
-    admissible = {k: f for k, f in fits.items() if f.cv['significant']} or fits
+    admissible = {k: f for k, f in fits.items()
+                  if f.cv['significant'] and f.cv.get('adequate', True)} or fits
     best_cv = min(f.cv['relative'] for f in admissible.values())
     bound = max((1.0 + tie) * best_cv, best_cv + slack) + 1e-12
     tied = [k for k, f in admissible.items() if f.cv['relative'] <= bound]
