@@ -15,7 +15,7 @@ from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec,
 from wirebonder_ff.core.feedforward_models import (CANDIDATES, fit_model, ModelFit,
                                                    parse_candidate, predicted_error)
 from wirebonder_ff.core.ilc_bf import BasisIlc, run_ilc_bf
-from wirebonder_ff.core.model_choice import choose_model
+from wirebonder_ff.core.model_choice import ADEQUACY, choose_model
 from wirebonder_ff.core.model_specs import controller_parameters, model_spec
 from wirebonder_ff.core.reference import task_reference
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
@@ -288,3 +288,23 @@ def test_ilc_bf_of_the_inverse_corrects_a_mass_error_on_the_friction_plant():
     # measured: 6.6e-6, 3.9e-6, 9.2e-7, 1.7e-7, 1.0e-7, 1.7e-8, 3.4e-9 m
     assert result.rms_error[-1] < 2e-3 * result.rms_error[0]
     assert result.theta[1] == pytest.approx(THETA[1], rel=1e-4)
+
+
+def test_a_model_that_does_not_explain_the_trial_is_not_admissible():
+    # The measured error of the f_NOILC trial carries 1 um the model cannot produce (a
+    # ripple, say): its misfit is far beyond ADEQUACY x the NOILC rms, so the rows win.
+    sp, f, r_fit, model = friction_data()
+    k = np.arange(r_fit.size)
+    unexplained = 1e-6 * np.sin(2 * np.pi * k / 97.0)
+    odd = ClosedLoopModel(model.reference, TS, model.gains, model.loop_delay, 0,
+                          model.motor_constant, model.u_max, measured=unexplained)
+    choice = choose_model(sp, f, r_fit, ('paper', 'coulomb', 'inverse'), closed_loop=odd,
+                          noise_rms=2e-8)
+    cv = choice.fits['inverse'].cv
+    assert cv['adequate'] is False and cv['fold_costs'] == []
+    assert cv['misfit_rms'] > ADEQUACY * 2e-8
+    assert choice.best == 'coulomb'
+    # the same data with the trial's error as measured (none): admissible and chosen
+    good = choose_model(sp, f, r_fit, ('paper', 'coulomb', 'inverse'), closed_loop=model,
+                        noise_rms=2e-8)
+    assert good.fits['inverse'].cv['adequate'] and good.best == 'inverse'
