@@ -9,9 +9,10 @@ extrapolation rms over the linear feedforward's and over the noise floor, its
 mass-parameter spread, the best model's cross-validated cost over the paper
 model's, and the same figures for the paper's model. A variant whose run
 fails with a trial beyond error_limit is run again with ``--retry-error-limit``
-(say so when quoting it).
+(say so when quoting it). ``--friction`` runs the friction plants beyond the
+catalogue (``plant_variants.FRICTION_VARIANTS``) instead.
 
-    python scripts/model_study.py [--only NAME ...] [--ilc-bf chosen|all]
+    python scripts/model_study.py [--only NAME ...] [--friction] [--ilc-bf chosen|all]
                                   [--retry-error-limit M] [--json OUT]
 """
 
@@ -21,7 +22,8 @@ import sys
 import time
 
 from wirebonder_ff.offline_driver import OfflineDriver
-from wirebonder_ff.plant_variants import config_for, variant, variant_names, VARIANTS
+from wirebonder_ff.plant_variants import (config_for, FRICTION_VARIANTS, variant, variant_names,
+                                          VARIANTS)
 from wirebonder_ff.reproduce import run_experiment
 
 
@@ -106,9 +108,12 @@ def main(argv=None):
     parser.add_argument('--retry-error-limit', type=float, default=0.02,
                         help='error_limit [m] of the second run of a variant that aborted')
     parser.add_argument('--json', default=None, help='also write the rows here')
+    parser.add_argument('--friction', action='store_true',
+                        help='the friction plants of plant_variants.FRICTION_VARIANTS')
     args = parser.parse_args(argv)
     try:
-        chosen = [variant(n) for n in args.only] if args.only else list(VARIANTS)
+        chosen = [variant(n) for n in args.only] if args.only else \
+            list(FRICTION_VARIANTS if args.friction else VARIANTS)
     except KeyError as err:
         parser.error(err.args[0])
     rows = []

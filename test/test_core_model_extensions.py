@@ -17,7 +17,8 @@ import pytest
 from wirebonder_ff.core.bases import feedforward_basis, feedforward_operator, operator_jacobian
 from wirebonder_ff.core.config import config_from_dict, feedforward_from, gains_from, task_from
 from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec, preview
-from wirebonder_ff.core.feedforward_models import fit_model, model_feedforward, ModelFit, ModelSpec
+from wirebonder_ff.core.feedforward_models import (CANDIDATES, fit_model, model_feedforward,
+                                                   ModelFit, ModelSpec)
 from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.model_choice import _best, significance
 from wirebonder_ff.core.model_specs import controller_parameters, model_spec
@@ -138,9 +139,12 @@ def test_significance_is_the_jackknife_t_of_the_added_gains():
 
 class _Fit:
 
-    def __init__(self, cv, n, significant=True):
+    def __init__(self, cv, n, significant=True, spec=None, adequate=None):
         self.cv = {'relative': cv, 'significant': significant}
+        if adequate is not None:
+            self.cv['adequate'] = adequate
         self.n_parameters = n
+        self.spec = spec if spec is not None else CANDIDATES['paper']
 
 
 def test_choice_skips_insignificant_models_and_ties_within_the_noise():
@@ -150,6 +154,17 @@ def test_choice_skips_insignificant_models_and_ties_within_the_noise():
     assert _best(fits, 0.05, slack=0.19e-6) == 'jerk'
     assert _best(fits, 0.05, slack=0.21e-6) == 'paper'  # the gain is below the noise
     assert _best({'a': _Fit(1.0, 3, False), 'b': _Fit(2.0, 2, False)}, 0.05) == 'a'
+
+
+def test_a_simulated_inverse_competes_only_after_coulomb_rows_and_when_adequate():
+    inverse = CANDIDATES['inverse']
+    rows = {'paper': _Fit(1.0e-6, 3), 'coulomb': _Fit(0.5e-6, 5, spec=CANDIDATES['coulomb'])}
+    low = _Fit(1e-9, 5, spec=inverse, adequate=True)
+    assert _best({**rows, 'inverse': low}, 0.05) == 'inverse'
+    assert _best({**rows, 'inverse': _Fit(1e-9, 5, spec=inverse, adequate=False)},
+                 0.05) == 'coulomb'
+    no_friction = {'paper': _Fit(1.0e-6, 3), 'jerk': _Fit(0.8e-6, 4)}
+    assert _best({**no_friction, 'inverse': low}, 0.05) == 'jerk'
 
 
 # ------------------------------------------------------------ learned_params.yaml

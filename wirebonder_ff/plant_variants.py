@@ -32,8 +32,8 @@ import math
 
 from .core.config import config_from_dict
 
-__all__ = ['PlantVariant', 'VARIANTS', 'variant', 'variant_names', 'config_for',
-           'PEAK_MOTOR_FORCE']
+__all__ = ['PlantVariant', 'VARIANTS', 'FRICTION_VARIANTS', 'variant', 'variant_names',
+           'config_for', 'PEAK_MOTOR_FORCE']
 
 #: Peak motor force of the default config on its training task [N]: Kf g(5.2 A).
 PEAK_MOTOR_FORCE = 15.0 * 10.0 * math.tanh(0.52)
@@ -141,14 +141,44 @@ VARIANTS = (
 )
 
 
+def _friction_with(name, fraction, description, learner=None, **plant):
+    values = dict(_friction(fraction))
+    values.update(plant)
+    return PlantVariant(name, description, plant=values, learner=learner or {})
+
+
+#: Coulomb friction far from the catalogue's two levels and with one other deviation each
+#: (``scripts/model_study.py --friction``): where the simulated inverse holds and where not.
+FRICTION_VARIANTS = (
+    _friction_with('friction_0p5pct', 0.005, 'Coulomb friction 0.5 %'),
+    _friction_with('friction_10pct', 0.10, 'Coulomb friction 10 %'),
+    _friction_with('friction_5pct_vs_0p3mm', 0.05, 'friction 5 %, smoothing 0.3 mm/s',
+                   **{'friction.smoothing_velocity': 3e-4}),
+    _friction_with('friction_5pct_vs_3mm', 0.05, 'friction 5 %, smoothing 3 mm/s',
+                   **{'friction.smoothing_velocity': 3e-3}),
+    _friction_with('friction_3pct_heavy', 0.03, 'friction 3 %, mass +30 % (model told)',
+                   learner={'model.mass': _M_HAT * 1.3}, mass=_M * 1.3),
+    _friction_with('friction_3pct_algebraic', 0.03, 'friction 3 %, algebraic saturation',
+                   **{'saturation.shape': 'algebraic'}),
+    _friction_with('friction_3pct_flex_550', 0.03, 'friction 3 %, flexible mode 550 Hz',
+                   flex_frequency_hz=550.0, flex_damping=0.03),
+    _friction_with('friction_3pct_delay_1', 0.03, 'friction 3 %, one sample of drive delay',
+                   delay_samples=1),
+    _friction_with('friction_3pct_current_loop_2khz', 0.03, 'friction 3 %, current loop 2 kHz',
+                   **{'current_loop.bandwidth_hz': 2000.0}),
+    _friction_with('friction_3pct_ripple_2pct_40mm', 0.03, 'friction 3 %, ripple 2 % / 40 mm',
+                   **{'force_ripple.amplitude': 0.02, 'force_ripple.period': 0.04}),
+)
+
+
 def variant_names():
     """Return the names of :data:`VARIANTS` in order."""
     return [v.name for v in VARIANTS]
 
 
 def variant(name):
-    """Return the variant called ``name``; ``KeyError`` listing the names otherwise."""
-    for v in VARIANTS:
+    """Return the variant called ``name`` (or of :data:`FRICTION_VARIANTS`); ``KeyError``."""
+    for v in VARIANTS + FRICTION_VARIANTS:
         if v.name == name:
             return v
     raise KeyError(f'no plant variant {name!r} (known: {", ".join(variant_names())})')
