@@ -57,6 +57,9 @@ def test_the_same_conditions_keep_everything(learned):
                                learner.task_id) == []
     np.testing.assert_array_equal(loaded.feedforward, learner.feedforward)
     np.testing.assert_array_equal(loaded.wiener.theta, learner.wiener.theta)
+    # the error of the f_NOILC trial (the measured side of the output-error fits) too
+    assert learner.feedforward_error is not None and np.any(learner.feedforward_error)
+    np.testing.assert_array_equal(loaded.feedforward_error, learner.feedforward_error)
 
 
 @pytest.mark.parametrize('change', ['task', 'model', 'feedback', 'drive delay', 'current loop',
@@ -84,6 +87,7 @@ def test_a_task_model_or_feedback_change_drops_noilc_and_keeps_the_fit(learned, 
     assert 'noilc: dropped' in lines[1] and change in lines[1], lines
     assert lines[2].startswith('fit: kept'), lines
     assert loaded.feedforward is None and loaded.reference is None and not loaded.noilc_rms
+    assert loaded.feedforward_error is None
     np.testing.assert_array_equal(loaded.wiener.theta, learner.wiener.theta)
     assert loaded.linear is not None
     # Checked once: the kept state now counts as learned under these conditions.

@@ -121,6 +121,7 @@ def _has(learner, item):
 def _drop(learner, item):
     if item == 'noilc':
         learner.reference = learner.feedforward = learner.next_feedforward = None
+        learner.feedforward_error = None
         learner.task_id = None
         learner.noilc_rms = []
     elif item == 'fit':
