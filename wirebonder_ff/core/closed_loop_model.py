@@ -10,8 +10,8 @@ ignores there (the zero at -1 of the ZOH double integrator, excited at the
 move start) SP_hat takes for errors of several times the noise floor. Fitted
 through SP_hat, the simulated-inverse model
 (:mod:`wirebonder_ff.core.simulated_inverse`) copies those components of
-f_NOILC and misses the mass and phi by 1e-4 and 2e-3, which on a new task is
-5-8 x the noise floor.
+f_NOILC and misses m/Kf by 7e-5 and phi by 0.17 % on a 5 % friction stage,
+3.7-4 x the noise floor on new tasks (5-8 x on the fastest).
 
 :class:`ClosedLoopModel` instead simulates the trial itself through the model:
 the Hammerstein plant of the learner's model class (``phi tanh(u / phi)``, or
@@ -21,8 +21,8 @@ own PID (the same discrete filter, the loop delay), driven by the reference and
 f_NOILC. If the model is right, it tracks r under f_NOILC as the stage did:
 the misfit ``e_model - e_measured`` (the measured error of the trial of f_NOILC,
 corrected for late commands; zero when unknown) is the cost, output error in
-closed loop (:meth:`ClosedLoopModel.misfit`). The
-plant is :class:`~wirebonder_ff.core.plant.HammersteinPlant` with the model's
+closed loop (:meth:`ClosedLoopModel.misfit`). The plant is
+:class:`~wirebonder_ff.core.plant.HammersteinPlant` with the model's
 parameters (noise and quantisation off): the learner's model class, not the
 simulated machine's truth, which never enters.
 

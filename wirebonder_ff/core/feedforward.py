@@ -23,7 +23,7 @@ import numpy as np
 from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforward_operator,
                     RIPPLE_BASES, RIPPLE_PERIOD, validate_bases)
 from .nonlinearity import make_nonlinearity
-from .simulated_inverse import check_inverse_bases, simulated_inverse
+from .simulated_inverse import check_inverse_bases, INVERSES, simulated_inverse
 from .wiener import wiener_feedforward
 
 __all__ = ['FEEDFORWARD_MODES', 'FEEDFORWARD_NONLINEARITIES', 'FEEDFORWARD_INVERSES',
@@ -34,7 +34,7 @@ FEEDFORWARD_MODES = ('none', 'linear', 'wiener', 'ilc')
 #: Values of ``feedforward.nonlinearity`` (the h of mode ``wiener``).
 FEEDFORWARD_NONLINEARITIES = ('atanh', 'algebraic', 'monotone')
 #: Values of ``feedforward.inverse``: x = Psi(r) theta (``bases``) or the simulated inverse.
-FEEDFORWARD_INVERSES = ('bases', 'simulated')
+FEEDFORWARD_INVERSES = INVERSES
 #: Largest ``feedforward.preview_samples`` [samples].
 MAX_PREVIEW = 100
 

@@ -38,15 +38,11 @@ from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, feedforw
                     operator_jacobian, RIPPLE_BASES, RIPPLE_PERIOD, validate_bases)
 from .nonlinearity import make_nonlinearity, Monotone, NONLINEARITIES
 from .shape_search import search_scalar, SHAPE_RANGES
-from .simulated_inverse import INVERSE_BASES, simulated_inverse
+from .simulated_inverse import INVERSE_BASES, INVERSES, simulated_inverse
 from .wiener import _validate_fit_data, DOMAIN_MARGIN, gauss_newton
 
-__all__ = ['ModelSpec', 'INVERSES', 'CANDIDATES', 'DEFAULT_CANDIDATES', 'parse_candidate',
+__all__ = ['ModelSpec', 'CANDIDATES', 'DEFAULT_CANDIDATES', 'parse_candidate',
            'ModelFit', 'fit_model', 'model_feedforward', 'predicted_error']
-
-#: How a model computes its input x of h: ``bases`` (``Psi(r) theta``) or ``simulated``
-#: (:func:`~wirebonder_ff.core.simulated_inverse.simulated_inverse`).
-INVERSES = ('bases', 'simulated')
 
 #: Output nonlinearities a ``simulated`` model may have (those the model plant inverts).
 SIMULATED_NONLINEARITIES = ('atanh', 'algebraic', 'identity')
@@ -247,7 +243,7 @@ def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
     ripple_period : float
         Period of the ripple bases [m].
     inverse : str
-        ``bases`` or ``simulated`` (:data:`INVERSES`).
+        ``bases`` or ``simulated`` (:data:`~wirebonder_ff.core.simulated_inverse.INVERSES`).
 
     Returns
     -------
@@ -720,8 +716,8 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
     nb = theta0.size
     select = np.ones(r.size, dtype=bool) if weights is None else weights > 0.0
     wsel = None if weights is None else np.sqrt(weights[select])
-    energy_full = sp.apply(f_target)
-    energy = float(np.sum((energy_full[select] * (1.0 if wsel is None else wsel)) ** 2))
+    sp_f = sp.apply(f_target)[select]
+    energy = float(np.sum((sp_f if wsel is None else sp_f * wsel) ** 2))  # ||SP_hat f||^2
     scale = 1.0 / max(math.sqrt(energy / max(int(select.sum()), 1)), 1e-300)
 
     def split(p):
@@ -753,9 +749,9 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
         pass
     h = make_nonlinearity(spec.nonlinearity, {'phi': phi} if with_phi else None)
     _, clipped = h(simulated_inverse(r, sp.sample_time, theta, spec.bases, vs), margin)
+    cost = cost_scaled / scale ** 2
     return ModelFit(spec=spec, theta=np.asarray(theta, dtype=float), nonlinearity=h,
-                    cost=cost_scaled / scale ** 2, relative_cost=cost_scaled * (
-                        1.0 / scale ** 2) / max(energy, 1e-300),
+                    cost=cost, relative_cost=cost / max(energy, 1e-300),
                     std=std, clipped=int(clipped), coulomb_velocity=float(vs),
                     grid={'evaluations': int(sol.nfev), 'start': origin})
 

@@ -79,7 +79,7 @@ class BasisIlc:
         else:
             self.basis = feedforward_basis(r, sp.sample_time, bases, coulomb_velocity,
                                            ripple_period)
-        if inverse != 'simulated' and any(b in RIPPLE_BASES for b in bases):
+        if inverse == 'bases' and any(b in RIPPLE_BASES for b in bases):
             if theta0 is None:
                 raise ValueError('ILC-BF with ripple bases needs theta0 (its Jacobian)')
             self.basis = operator_jacobian(theta0, self.basis, tuple(bases))[1]

@@ -215,8 +215,10 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
     specs = [parse_candidate(c) if isinstance(c, str) else c for c in candidates]
     if not specs:
         raise ValueError('fit.candidates must not be empty')
+    if all(s.simulated for s in specs):
+        raise ValueError('fit.candidates needs a model of rows besides the simulated inverses')
     left_out = [s.name for s in specs if s.simulated and closed_loop is None]
-    specs = [s for s in specs if s.name not in left_out] or specs
+    specs = [s for s in specs if s.name not in left_out]
     names = [s.name for s in specs]
     if len(set(names)) != len(names):
         raise ValueError(f'fit.candidates names {names} must be unique')
@@ -241,17 +243,14 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
     simulated = [spec for spec in specs if spec.simulated]
     for spec in rows + simulated:
         if spec.simulated:
-            if not fits:
-                raise ValueError('fit.candidates needs a model of rows besides the '
-                                 'simulated inverses')
-            best_rows = _best(fits, tie, slack)
+            best_rows = _best(fits, tie, slack)  # fits holds the rows only so far
             if 'coulomb' not in fits[best_rows].spec.bases:
                 not_fitted.append(spec.name)
                 continue
         fit = fit_model(sp, f_target, r, spec, margin=margin, closed_loop=closed_loop)
         if spec.simulated and noise_rms is not None:
             misfit = math.sqrt(fit.cost / r.size)
-            if misfit > ADEQUACY * float(noise_rms):
+            if not _adequate(misfit, noise_rms):
                 # Not even the trial it was fitted to does the model explain: no folds (each
                 # would spend its evaluations in vain), not admissible.
                 fit.cv = {'cost': float(fit.cost), 'relative': float(fit.cost) / energy,
@@ -291,7 +290,7 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
             held_samples = sum(b - a for a, b in folds)
             misfit = math.sqrt(float(sum(held)) / held_samples)
             fit.cv['misfit_rms'] = misfit
-            fit.cv['adequate'] = noise_rms is None or misfit <= ADEQUACY * float(noise_rms)
+            fit.cv['adequate'] = _adequate(misfit, noise_rms)
         fits[spec.name] = fit
         if progress is not None:
             progress(spec.name, fit)
@@ -313,6 +312,11 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
         why = simulated_reason or 'no closed-loop model for their output error'
         criterion += f'; left out ({why}): {", ".join(left_out)}'
     return ModelChoice(fits=fits, best=best, folds=folds, tie=float(tie), criterion=criterion)
+
+
+def _adequate(misfit_rms, noise_rms):
+    """Whether a simulated model's misfit rms is within :data:`ADEQUACY` x the NOILC rms."""
+    return noise_rms is None or misfit_rms <= ADEQUACY * float(noise_rms)
 
 
 def _best(fits, tie, slack=0.0):

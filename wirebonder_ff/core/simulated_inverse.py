@@ -42,8 +42,13 @@ import math
 
 import numpy as np
 
-__all__ = ['INVERSE_BASES', 'SATURATED', 'NEAR_REST', 'STIFF_STEP', 'check_inverse_bases',
-           'simulated_inverse', 'inverse_jacobian']
+__all__ = ['INVERSES', 'INVERSE_BASES', 'SATURATED', 'NEAR_REST', 'STIFF_STEP',
+           'check_inverse_bases', 'simulated_inverse', 'inverse_jacobian']
+
+#: How a feedforward computes the input x of h: ``bases`` (the rows ``Psi(r) theta``) or
+#: ``simulated`` (:func:`simulated_inverse`); ``feedforward.inverse``,
+#: ``ModelSpec.inverse``.
+INVERSES = ('bases', 'simulated')
 
 #: The bases whose gains the simulated inverse holds (``acceleration`` required).
 INVERSE_BASES = ('velocity', 'acceleration', 'coulomb')
