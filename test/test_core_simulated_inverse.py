@@ -120,6 +120,8 @@ def test_the_jacobian_matches_central_differences():
     (VAC, (0.2, 0.0, 0.1), 'must be > 0'),
     (VAC, (0.2, 0.06, -0.1), 'must be >= 0'),
     (VAC, (0.2, 0.06), 'one per basis'),
+    (VAC + ('jerk',), (0.2, 0.06, 0.1, -1e-6), 'jerk gain'),
+    (VAC + ('snap',), (0.2, 0.06, 0.1, -1e-9), 'snap gain'),
     (VAC, (0.2, math.nan, 0.1), 'finite'),
 ])
 def test_bad_models_are_refused(bases, theta, match):
@@ -243,7 +245,7 @@ def test_without_friction_in_the_chosen_rows_the_inverse_is_not_fitted():
 
 def test_the_specs_and_parameters_of_a_simulated_inverse_are_checked():
     assert parse_candidate('velocity+acceleration+coulomb:atanh:simulated').simulated
-    for bad in ('velocity+acceleration+jerk:atanh:simulated',
+    for bad in ('velocity+acceleration+ripple_sin:atanh:simulated',
                 'velocity+acceleration:monotone:simulated',
                 'velocity+acceleration:atanh:exact'):
         with pytest.raises(ValueError):
@@ -308,3 +310,71 @@ def test_a_model_that_does_not_explain_the_trial_is_not_admissible():
     good = choose_model(sp, f, r_fit, ('paper', 'coulomb', 'inverse'), closed_loop=model,
                         noise_rms=2e-8)
     assert good.fits['inverse'].cv['adequate'] and good.best == 'inverse'
+
+
+# ----------------------------------------------------- output dynamics: a lag, a mode
+
+def test_the_prefiltered_reference_is_r_plus_c1_r_dot_plus_c2_r_ddot():
+    # Closed form: for the cubic r = t^2 + t^3 the central differences give
+    # r' = 2 t + 3 t^2 + Ts^2 and r'' = 2 + 6 t exactly (interior samples).
+    t = np.arange(50) * TS
+    r = t ** 2 + t ** 3
+    c1, c2 = 8e-5, 1e-7
+    out = si.prefiltered_reference(r, TS, c1, c2)
+    expected = r + c1 * (2 * t + 3 * t ** 2 + TS ** 2) + c2 * (2 + 6 * t)
+    assert_allclose(out[1:-1], expected[1:-1], rtol=1e-12, atol=1e-18)
+    assert np.array_equal(si.prefiltered_reference(r, TS, 0.0, 0.0), r)
+    theta = (0.2, 0.06, 0.1, 0.06 * c1, 0.06 * c2)
+    assert si.output_dynamics(VAC + ('jerk', 'snap'), theta) == \
+        pytest.approx((c1, c2), rel=1e-12)
+    assert si.output_dynamics(VAC, THETA) == (0.0, 0.0)
+
+
+def _model_error(bases, theta, plant_theta, plant_bases):
+    """Rms error of the model plant of (plant_theta, plant_bases) under the inverse of theta."""
+    _, _, r_fit, model = friction_data()
+    x = simulated_inverse(r_fit, TS, theta, bases, VS)
+    f = PHI * np.arctanh(x / PHI)
+    e = model.error(f, plant_theta, plant_bases, VS, PHI)
+    return float(np.sqrt(np.mean(e ** 2)))
+
+
+@pytest.mark.parametrize('c1, c2', [(1.0 / (2 * np.pi * 2000.0), 0.0),
+                                    (2 * 0.03 / (2 * np.pi * 550.0),
+                                     1.0 / (2 * np.pi * 550.0) ** 2)])
+def test_the_inverse_with_output_dynamics_tracks_the_model_with_the_lag_or_mode(c1, c2):
+    # Dense oracle: the core's Hammerstein plant with the current loop (c2 = 0) or the
+    # flexible mode, friction 5 %, in the trial's closed loop. Measured: a 2 kHz lag 7.6e-8
+    # vs 7.6e-6 m with the rigid inverse, a 550 Hz mode 3.8e-8 vs 5.1e-6 m.
+    bases = VAC + (('jerk',) if c2 == 0.0 else ('jerk', 'snap'))
+    theta = THETA + ((THETA[1] * c1,) if c2 == 0.0 else (THETA[1] * c1, THETA[1] * c2))
+    _, model = _closed_loop()
+    p = model.plant_parameters(theta, bases, VS, PHI)
+    if c2 == 0.0:
+        assert p.current_loop_bandwidth_hz == pytest.approx(2000.0, rel=1e-12)
+        assert p.flex_frequency_hz == 0.0
+    else:
+        assert p.flex_frequency_hz == pytest.approx(550.0, rel=1e-12)
+        assert p.flex_damping == pytest.approx(0.03, rel=1e-12)
+    with_dynamics = _model_error(bases, theta, theta, bases)
+    rigid = _model_error(VAC, THETA, theta, bases)
+    assert with_dynamics < 0.03 * rigid
+    assert with_dynamics < 1e-7
+
+
+def test_the_output_error_fit_recovers_a_current_loop_lag():
+    # Data of the model class: the plant with friction 5 % and a 2 kHz current loop driven
+    # by its inverse; the fit starts from the coulomb + jerk rows.
+    c1 = 1.0 / (2 * np.pi * 2000.0)
+    bases = VAC + ('jerk',)
+    theta = THETA + (THETA[1] * c1,)
+    sp, _, r_fit, model = friction_data()
+    x = simulated_inverse(r_fit, TS, theta, bases, VS)
+    f = PHI * np.arctanh(x / PHI)
+    measured = model.error(f, theta, bases, VS, PHI)
+    data = ClosedLoopModel(model.reference, TS, model.gains, model.loop_delay, 0,
+                           model.motor_constant, model.u_max, measured=measured)
+    fit = fit_model(sp, f, r_fit, CANDIDATES['inverse_lag'], closed_loop=data)
+    assert fit.theta[1] == pytest.approx(THETA[1], rel=1e-4)
+    assert si.output_dynamics(bases, fit.theta)[0] == pytest.approx(c1, rel=2e-2)
+    assert fit.nonlinearity.parameters()['phi'] == pytest.approx(PHI, rel=1e-3)

@@ -16,7 +16,8 @@ f_NOILC and misses m/Kf by 7e-5 and phi by 0.17 % on a 5 % friction stage,
 :class:`ClosedLoopModel` instead simulates the trial itself through the model:
 the Hammerstein plant of the learner's model class (``phi tanh(u / phi)``, or
 the algebraic sigmoid, then the rigid body with Coulomb friction
-``theta_c tanh(v / v_s)``, the drive's delay) in the loop with the controller's
+``theta_c tanh(v / v_s)``, with jerk / snap gains a current-loop lag or a
+flexible mode, the drive's delay) in the loop with the controller's
 own PID (the same discrete filter, the loop delay), driven by the reference and
 f_NOILC. If the model is right, it tracks r under f_NOILC as the stage did:
 the misfit ``e_model - e_measured`` (the measured error of the trial of f_NOILC,
@@ -37,7 +38,7 @@ import numpy as np
 from .feedback import DiscreteFeedback, PidGains
 from .plant import HammersteinPlant
 from .plant_parameters import PlantParameters
-from .simulated_inverse import check_inverse_bases
+from .simulated_inverse import check_inverse_bases, output_dynamics
 from .trials import CommandDelay
 
 __all__ = ['ClosedLoopModel']
@@ -118,7 +119,11 @@ class ClosedLoopModel:
         theta : array_like
             One gain per basis (:func:`~wirebonder_ff.core.simulated_inverse.check_inverse_bases`).
         bases : sequence of str
-            Subset of velocity, acceleration, coulomb.
+            Subset of velocity, acceleration, coulomb, jerk, snap. With ``snap``
+            the encoder follows the mass through a flexible mode of
+            ``w = 1 / sqrt(c2)``, ``zeta = c1 w / 2``; with ``jerk`` alone the
+            current follows the command through a lag of ``1 / c1``
+            (:func:`~wirebonder_ff.core.simulated_inverse.output_dynamics`).
         coulomb_velocity : float
             v_s [m/s].
         phi : float or None
@@ -133,6 +138,13 @@ class ClosedLoopModel:
 
         """
         theta_v, theta_m, theta_c = check_inverse_bases(bases, theta)
+        c1, c2 = output_dynamics(bases, theta)
+        dynamics = {}
+        if c2 > 0.0:
+            dynamics = {'flex_frequency_hz': 1.0 / (2.0 * math.pi * math.sqrt(c2)),
+                        'flex_damping': c1 / (2.0 * math.sqrt(c2))}
+        elif c1 > 0.0:
+            dynamics = {'current_loop_bandwidth_hz': 1.0 / (2.0 * math.pi * c1)}
         if nonlinearity not in _SHAPES:
             raise ValueError(f'the closed-loop model has no saturation for {nonlinearity!r}')
         kf = self.motor_constant
@@ -143,7 +155,7 @@ class ClosedLoopModel:
             servo_rate_hz=1.0 / self.sample_time, noise_std=0.0, encoder_resolution=0.0,
             saturation_shape=_SHAPES[nonlinearity], friction_coulomb=theta_c * kf,
             friction_smoothing_velocity=float(coulomb_velocity),
-            delay_samples=self.drive_delay)
+            delay_samples=self.drive_delay, **dynamics)
 
     def error(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity='atanh'):
         """

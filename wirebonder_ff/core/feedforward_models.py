@@ -164,6 +164,10 @@ CANDIDATES = {
     'inverse': ModelSpec('inverse', _VAC, 'atanh', inverse='simulated', **_EST),
     'inverse_algebraic': ModelSpec('inverse_algebraic', _VAC, 'algebraic', inverse='simulated',
                                    **_EST),
+    'inverse_lag': ModelSpec('inverse_lag', _VAC + ('jerk',), 'atanh', inverse='simulated',
+                             **_EST),
+    'inverse_flex': ModelSpec('inverse_flex', _VAC + ('jerk', 'snap'), 'atanh',
+                              inverse='simulated', **_EST),
 }
 
 #: The default ``fit.candidates``: the paper's model, the linear one it replaces, one model
@@ -181,7 +185,8 @@ CANDIDATES = {
 DEFAULT_CANDIDATES = tuple(CANDIDATES[k] for k in
                            ('paper', 'linear', 'coulomb', 'algebraic', 'coulomb_algebraic',
                             'coulomb_monotone', 'monotone8', 'jerk', 'flex', 'coulomb_flex',
-                            'ripple', 'full', 'inverse', 'inverse_algebraic'))
+                            'ripple', 'full', 'inverse', 'inverse_algebraic', 'inverse_lag',
+                            'inverse_flex'))
 
 
 def parse_candidate(text):
@@ -663,6 +668,9 @@ SIMULATED_EVALUATIONS = 20
 #: The output-error fit keeps v_s within this factor of the start's (the rows' estimate).
 VS_FACTOR = 3.0
 
+#: Highest flexible mode of a simulated inverse with ``snap``, as a fraction of Nyquist.
+MODE_LIMIT = 0.9
+
 
 def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margin, closed_loop,
                    start):
@@ -697,10 +705,15 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
     lower = np.full(theta0.size, -np.inf)
     upper = np.full(theta0.size, np.inf)
     lower[index['acceleration']] = 1e-3 * theta0[index['acceleration']]
-    for name in ('velocity', 'coulomb'):
-        if name in index:  # the model plant's damping and friction are >= 0
+    for name in ('velocity', 'coulomb', 'jerk'):
+        if name in index:  # the model plant's damping, friction and lag are >= 0
             lower[index[name]] = 0.0
             theta0[index[name]] = max(theta0[index[name]], 0.0)
+    if 'snap' in index:
+        # The model plant's mode 1 / sqrt(c2) below MODE_LIMIT x Nyquist, with room for m.
+        w_max = 2.0 * math.pi * MODE_LIMIT * 0.5 / sp.sample_time
+        lower[index['snap']] = 1.5 * theta0[index['acceleration']] / w_max ** 2
+        theta0[index['snap']] = max(theta0[index['snap']], 2.0 * lower[index['snap']])
     p0, lo, hi = [theta0], [lower], [upper]
     if estimate_vs:
         p0.append([math.log(vs0)])

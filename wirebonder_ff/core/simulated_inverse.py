@@ -43,15 +43,17 @@ import math
 import numpy as np
 
 __all__ = ['INVERSES', 'INVERSE_BASES', 'SATURATED', 'NEAR_REST', 'STIFF_STEP',
-           'check_inverse_bases', 'simulated_inverse', 'inverse_jacobian']
+           'check_inverse_bases', 'output_dynamics', 'prefiltered_reference',
+           'simulated_inverse', 'inverse_jacobian']
 
 #: How a feedforward computes the input x of h: ``bases`` (the rows ``Psi(r) theta``) or
 #: ``simulated`` (:func:`simulated_inverse`); ``feedforward.inverse``,
 #: ``ModelSpec.inverse``.
 INVERSES = ('bases', 'simulated')
 
-#: The bases whose gains the simulated inverse holds (``acceleration`` required).
-INVERSE_BASES = ('velocity', 'acceleration', 'coulomb')
+#: The bases whose gains the simulated inverse holds (``acceleration`` required); ``jerk``
+#: and ``snap`` are the output dynamics (:func:`output_dynamics`).
+INVERSE_BASES = ('velocity', 'acceleration', 'coulomb', 'jerk', 'snap')
 
 #: ``|v| / v_s`` beyond which tanh(v / v_s) is taken as its sign (1 - 8e-18 at 20).
 SATURATED = 20.0
@@ -86,7 +88,8 @@ def check_inverse_bases(bases, theta):
     ------
     ValueError
         A basis outside :data:`INVERSE_BASES`, no ``acceleration``, theta not
-        one finite value per basis, ``theta_m <= 0`` or ``theta_c < 0``.
+        one finite value per basis, ``theta_m <= 0``, ``theta_c < 0`` or a
+        negative ``jerk`` / ``snap`` gain.
 
     """
     bases = tuple(bases)
@@ -107,7 +110,71 @@ def check_inverse_bases(bases, theta):
     if out[2] < 0.0:
         raise ValueError(f'feedforward.inverse simulated: the coulomb gain (F_c / Kf) = '
                          f'{out[2]!r} must be >= 0')
+    for name in ('jerk', 'snap'):
+        if gains.get(name, 0.0) < 0.0:
+            raise ValueError(f'feedforward.inverse simulated: the {name} gain = '
+                             f'{gains[name]!r} must be >= 0 (a lag or a mode)')
     return out
+
+
+def output_dynamics(bases, theta):
+    """
+    Return the output dynamics ``(c1, c2)`` [s, s^2] of a simulated inverse.
+
+    The jerk and snap gains of a simulated inverse are those of the rows,
+    ``theta_j = theta_m c1`` and ``theta_s = theta_m c2``: the model's encoder
+    follows its mass through ``1 / (1 + c1 s + c2 s^2)`` (a flexible mode
+    ``c1 = 2 zeta / w``, ``c2 = 1 / w^2``; a current-loop lag ``c1 = 1 / w_c``,
+    ``c2 = 0``), and the inverse brings the mass along the pre-filtered
+    reference ``r + c1 r' + c2 r''`` (:func:`simulated_inverse`).
+
+    Parameters
+    ----------
+    bases, theta
+        As :func:`check_inverse_bases`.
+
+    Returns
+    -------
+    tuple of float
+        ``(c1, c2)``; 0 for an absent basis.
+
+    """
+    _, theta_m, _ = check_inverse_bases(bases, theta)
+    gains = dict(zip(tuple(bases), np.asarray(theta, dtype=float).tolist()))
+    return gains.get('jerk', 0.0) / theta_m, gains.get('snap', 0.0) / theta_m
+
+
+def prefiltered_reference(r, sample_time, c1, c2):
+    """
+    Return the mass reference ``r + c1 r' + c2 r''`` [m] of output dynamics (c1, c2).
+
+    Derivatives by central differences over the samples, the reference held
+    beyond its ends (a task starts and ends at rest). Without output dynamics
+    (``c1 = c2 = 0``) r itself.
+
+    Parameters
+    ----------
+    r : numpy.ndarray
+        Reference [m], shape ``(N,)``.
+    sample_time : float
+        Ts [s].
+    c1, c2 : float
+        See :func:`output_dynamics` [s, s^2].
+
+    Returns
+    -------
+    numpy.ndarray
+        Shape ``(N,)`` [m].
+
+    """
+    r = np.asarray(r, dtype=float)
+    if c1 == 0.0 and c2 == 0.0:
+        return r
+    ext = np.concatenate(([r[0]], r, [r[-1]]))
+    ts = float(sample_time)
+    velocity = (ext[2:] - ext[:-2]) / (2.0 * ts)
+    acceleration = (ext[2:] - 2.0 * ext[1:-1] + ext[:-2]) / (ts * ts)
+    return r + c1 * velocity + c2 * acceleration
 
 
 def _linear_interval(ts, theta_v, theta_m):
@@ -139,7 +206,8 @@ def simulated_inverse(r, sample_time, theta, bases=INVERSE_BASES, coulomb_veloci
         Ts [s], > 0.
     theta : array_like
         One gain per basis: ``velocity`` [A s/m], ``acceleration`` [A s^2/m],
-        ``coulomb`` [A] (see :func:`check_inverse_bases`).
+        ``coulomb`` [A], ``jerk`` [A s^3/m], ``snap`` [A s^4/m] (see
+        :func:`check_inverse_bases`).
     bases : sequence of str
         Subset of :data:`INVERSE_BASES`, with ``acceleration``.
     coulomb_velocity : float
@@ -149,7 +217,9 @@ def simulated_inverse(r, sample_time, theta, bases=INVERSE_BASES, coulomb_veloci
     -------
     numpy.ndarray
         x [A], shape ``(N,)``: ``x_k`` held over ``[t_k, t_k+1]`` brings the model
-        to ``r_k+1``; the last sample holds the model at ``r_N-1``.
+        to ``rm_k+1``; the last sample holds the model at ``rm_N-1``. ``rm`` is
+        r itself, or with ``jerk`` / ``snap`` the mass reference of the output
+        dynamics (:func:`prefiltered_reference`, :func:`output_dynamics`).
 
     """
     theta_v, theta_m, theta_c = check_inverse_bases(bases, theta)
@@ -157,9 +227,10 @@ def simulated_inverse(r, sample_time, theta, bases=INVERSE_BASES, coulomb_veloci
     if r.ndim != 1 or r.size < 2 or not np.all(np.isfinite(r)):
         raise ValueError('the reference must be finite, 1-D, with at least 2 samples')
     ts = float(sample_time)
-    vs = float(coulomb_velocity)
     if not (math.isfinite(ts) and ts > 0.0):
         raise ValueError(f'sample_time = {sample_time!r} must be finite and > 0')
+    r = prefiltered_reference(r, ts, *output_dynamics(bases, theta))
+    vs = float(coulomb_velocity)
     if theta_c > 0.0 and not (math.isfinite(vs) and vs > 0.0):
         raise ValueError(f'coulomb_velocity = {coulomb_velocity!r} must be finite and > 0')
     decay, e1, e2 = _linear_interval(ts, theta_v, theta_m)
@@ -251,8 +322,9 @@ def inverse_jacobian(r, sample_time, theta, bases=INVERSE_BASES, coulomb_velocit
     r, sample_time, theta, bases, coulomb_velocity
         As :func:`simulated_inverse`.
     relative_step : float
-        Forward-difference step relative to ``|theta_i|`` (absolute
-        ``relative_step`` times the acceleration gain for a zero gain).
+        Forward-difference step relative to ``|theta_i|`` (for a zero gain
+        ``relative_step`` times the acceleration gain, times Ts for ``jerk``
+        and Ts^2 for ``snap``).
 
     Returns
     -------
@@ -265,8 +337,11 @@ def inverse_jacobian(r, sample_time, theta, bases=INVERSE_BASES, coulomb_velocit
     theta = np.asarray(theta, dtype=float)
     x = simulated_inverse(r, sample_time, theta, bases, coulomb_velocity)
     jac = np.empty((theta.size, x.size))
-    floor = abs(theta[list(bases).index('acceleration')]) if 'acceleration' in bases else 1.0
-    for i in range(theta.size):
+    theta_m = abs(theta[list(bases).index('acceleration')]) if 'acceleration' in bases else 1.0
+    ts = float(sample_time)
+    for i, name in enumerate(bases):
+        # A zero gain steps by its scale: theta_m times Ts per derivative beyond the second.
+        floor = theta_m * {'jerk': ts, 'snap': ts * ts}.get(name, 1.0)
         step = relative_step * max(abs(theta[i]), floor)
         moved = theta.copy()
         moved[i] += step
