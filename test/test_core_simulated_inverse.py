@@ -378,3 +378,26 @@ def test_the_output_error_fit_recovers_a_current_loop_lag():
     assert fit.theta[1] == pytest.approx(THETA[1], rel=1e-4)
     assert si.output_dynamics(bases, fit.theta)[0] == pytest.approx(c1, rel=2e-2)
     assert fit.nonlinearity.parameters()['phi'] == pytest.approx(PHI, rel=1e-3)
+
+
+def test_a_model_plant_the_core_cannot_integrate_does_not_end_the_fit():
+    # Beyond 0.999 x the true friction the model plant refuses (as the core plant does a
+    # friction too stiff for its sub-steps); the fit steps back and still finds the plant
+    # near that edge. Measured: 10 of 70 evaluations refused, m/Kf -3.8e-5 off.
+    sp, f, r_fit, model = friction_data()
+
+    class Refusing(ClosedLoopModel):
+        def misfit(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity):
+            calls.append(theta[2] > 0.999 * THETA[2])
+            if calls[-1]:
+                raise ValueError('friction_smoothing_velocity is too small')
+            return super().misfit(feedforward, theta, bases, coulomb_velocity, phi,
+                                  nonlinearity)
+
+    calls = []
+    refusing = Refusing(model.reference, TS, model.gains, model.loop_delay, 0,
+                        model.motor_constant, model.u_max)
+    fit = fit_model(sp, f, r_fit, CANDIDATES['inverse'], closed_loop=refusing)
+    assert any(calls)
+    assert fit.theta[2] <= 0.999 * THETA[2]
+    assert fit.theta[1] == pytest.approx(THETA[1], rel=5e-4)

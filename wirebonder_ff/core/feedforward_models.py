@@ -671,6 +671,10 @@ VS_FACTOR = 3.0
 #: Highest flexible mode of a simulated inverse with ``snap``, as a fraction of Nyquist.
 MODE_LIMIT = 0.9
 
+#: Scaled residual per sample of a model plant outside what the core plant integrates
+#: (the scaled residuals of a fit are those of ``SP_hat f_NOILC`` normalised to rms 1).
+OUTSIDE_PENALTY = 1e3
+
 
 def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margin, closed_loop,
                    start):
@@ -740,7 +744,13 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
 
     def fun(p):
         theta, vs, phi = split(p)
-        e = closed_loop.misfit(f_target, theta, spec.bases, vs, phi, spec.nonlinearity)[select]
+        try:
+            e = closed_loop.misfit(f_target, theta, spec.bases, vs, phi,
+                                   spec.nonlinearity)[select]
+        except ValueError:
+            # A model plant the core cannot integrate (e.g. friction too stiff for its
+            # sub-steps): a cost far above any trial's, so the trust region steps back.
+            return np.full(int(select.sum()), OUTSIDE_PENALTY)
         return e * scale if wsel is None else e * wsel * scale
 
     sol = least_squares(fun, np.clip(p0, lo, hi), bounds=(lo, hi), method='trf',
