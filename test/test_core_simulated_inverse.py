@@ -387,6 +387,7 @@ def test_a_model_plant_the_core_cannot_integrate_does_not_end_the_fit():
     sp, f, r_fit, model = friction_data()
 
     class Refusing(ClosedLoopModel):
+
         def misfit(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity):
             calls.append(theta[2] > 0.999 * THETA[2])
             if calls[-1]:
