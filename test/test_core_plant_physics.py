@@ -269,6 +269,18 @@ def test_ripple_without_current_is_no_force_and_with_it_matches_kf_of_x():
     assert acc == pytest.approx(1.2 * params.motor_constant * 1e-3 / params.mass, rel=1e-6)
 
 
+def test_the_ripple_phase_shifts_the_force_constant():
+    # phase pi / 2 at p = 0: Kf(0) = Kf (1 + a).
+    params = replace(CLEAN, i_max=math.inf, damping=0.0, ripple_amplitude=0.2,
+                     ripple_period=0.01, ripple_phase=math.pi / 2)
+    plant = HammersteinPlant(params)
+    plant.advance(1e-3)
+    acc = 2.0 * plant.state[0] / TS ** 2
+    assert acc == pytest.approx(1.2 * params.motor_constant * 1e-3 / params.mass, rel=1e-6)
+    with pytest.raises(ValueError, match='ripple_phase'):
+        replace(CLEAN, ripple_phase=math.nan)
+
+
 # --- defaults, linear part, validation ---------------------------------------------
 
 def test_defaults_are_the_exact_zoh_path():

@@ -245,7 +245,7 @@ def test_without_friction_in_the_chosen_rows_the_inverse_is_not_fitted():
 
 def test_the_specs_and_parameters_of_a_simulated_inverse_are_checked():
     assert parse_candidate('velocity+acceleration+coulomb:atanh:simulated').simulated
-    for bad in ('velocity+acceleration+ripple_sin:atanh:simulated',
+    for bad in ('velocity+jerk+ripple_sin:atanh:simulated',
                 'velocity+acceleration:monotone:simulated',
                 'velocity+acceleration:atanh:exact'):
         with pytest.raises(ValueError):
@@ -330,12 +330,12 @@ def test_the_prefiltered_reference_is_r_plus_c1_r_dot_plus_c2_r_ddot():
     assert si.output_dynamics(VAC, THETA) == (0.0, 0.0)
 
 
-def _model_error(bases, theta, plant_theta, plant_bases):
+def _model_error(bases, theta, plant_theta, plant_bases, period=0.02):
     """Rms error of the model plant of (plant_theta, plant_bases) under the inverse of theta."""
     _, _, r_fit, model = friction_data()
-    x = simulated_inverse(r_fit, TS, theta, bases, VS)
+    x = simulated_inverse(r_fit, TS, theta, bases, VS, period)
     f = PHI * np.arctanh(x / PHI)
-    e = model.error(f, plant_theta, plant_bases, VS, PHI)
+    e = model.error(f, plant_theta, plant_bases, VS, PHI, ripple_period=period)
     return float(np.sqrt(np.mean(e ** 2)))
 
 
@@ -388,12 +388,13 @@ def test_a_model_plant_the_core_cannot_integrate_does_not_end_the_fit():
 
     class Refusing(ClosedLoopModel):
 
-        def misfit(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity):
+        def misfit(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity,
+                   ripple_period):
             calls.append(theta[2] > 0.999 * THETA[2])
             if calls[-1]:
                 raise ValueError('friction_smoothing_velocity is too small')
             return super().misfit(feedforward, theta, bases, coulomb_velocity, phi,
-                                  nonlinearity)
+                                  nonlinearity, ripple_period)
 
     calls = []
     refusing = Refusing(model.reference, TS, model.gains, model.loop_delay, 0,
@@ -402,3 +403,43 @@ def test_a_model_plant_the_core_cannot_integrate_does_not_end_the_fit():
     assert any(calls)
     assert fit.theta[2] <= 0.999 * THETA[2]
     assert fit.theta[1] == pytest.approx(THETA[1], rel=5e-4)
+
+
+# ------------------------------------------------------------------ a force ripple
+
+RIPPLE = ('ripple_sin', 'ripple_cos')
+
+
+def test_the_ripple_divides_the_current_by_the_relative_force_constant():
+    # Closed form: x / (1 + c_s sin(2 pi rbar / P) + c_c cos(2 pi rbar / P)), rbar the
+    # interval's midpoint of the reference (the last sample holds it).
+    r = _move() + 0.003
+    c = (0.02, -0.015)
+    plain = simulated_inverse(r, TS, THETA, VAC, VS)
+    rippled = simulated_inverse(r, TS, THETA + c, VAC + RIPPLE, VS, 0.025)
+    mid = np.append((r[1:] + r[:-1]) / 2.0, r[-1])
+    k = 2 * np.pi / 0.025
+    assert_allclose(rippled, plain / (1 + c[0] * np.sin(k * mid) + c[1] * np.cos(k * mid)),
+                    rtol=1e-12)
+    assert si.ripple_modulation(r, VAC, THETA) is None
+    with pytest.raises(ValueError, match='ripple amplitude'):
+        simulated_inverse(r, TS, THETA + (0.8, 0.8), VAC + RIPPLE, VS)
+    with pytest.raises(ValueError, match='ripple_period'):
+        simulated_inverse(r, TS, THETA + c, VAC + RIPPLE, VS, 0.0)
+
+
+def test_the_inverse_with_a_ripple_tracks_the_model_plant_with_that_ripple():
+    # Dense oracle: the core plant with Kf (1 + a sin(2 pi p / P + phase)), a = 3 %, the
+    # phase from the gains and the reference's start, friction 5 %. Measured: 1.6e-8 m
+    # against 8.4e-6 m for the inverse without the ripple.
+    c = (0.03 * math.cos(0.7), 0.03 * math.sin(0.7))
+    _, model = _closed_loop()
+    p = model.plant_parameters(THETA + c, VAC + RIPPLE, VS, PHI, ripple_period=0.02)
+    assert p.ripple_amplitude == pytest.approx(0.03, rel=1e-12)
+    assert p.ripple_period == 0.02
+    assert p.ripple_phase == pytest.approx(0.7 + 2 * np.pi * model.reference[0] / 0.02,
+                                           rel=1e-12)
+    with_ripple = _model_error(VAC + RIPPLE, THETA + c, THETA + c, VAC + RIPPLE)
+    without = _model_error(VAC, THETA, THETA + c, VAC + RIPPLE)
+    assert with_ripple < 0.03 * without
+    assert with_ripple < 1e-7

@@ -150,7 +150,7 @@ def test_models_and_best_model(run):
     models, best = results['models'], results['best_model']
     # fit.candidates default; the simulated inverses only with Coulomb friction chosen
     assert list(models) == [c.name for c in DEFAULT_CANDIDATES if not c.simulated]
-    assert 'not fitted (no Coulomb friction chosen)' in results['model_choice']['criterion']
+    assert 'not fitted (no Coulomb friction chosen' in results['model_choice']['criterion']
     assert best in models
     for name, m in models.items():
         assert len(m['parameters']['theta']) == len(m['bases']), name

@@ -76,7 +76,7 @@ def plant_summary(config):
              'friction.coulomb': p.friction_coulomb,
              'friction.smoothing_velocity': p.friction_smoothing_velocity,
              'force_ripple.amplitude': p.ripple_amplitude,
-             'force_ripple.period': p.ripple_period,
+             'force_ripple.period': p.ripple_period, 'force_ripple.phase': p.ripple_phase,
              'current_loop.bandwidth_hz': p.current_loop_bandwidth_hz,
              'delay_samples': p.delay_samples, 'integration_substeps': p.substeps}
     model = {'mass': m.mass, 'kf': m.motor_constant, 'damping': m.damping}

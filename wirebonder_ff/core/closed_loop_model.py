@@ -35,6 +35,7 @@ import math
 
 import numpy as np
 
+from .bases import RIPPLE_PERIOD
 from .feedback import DiscreteFeedback, PidGains
 from .plant import HammersteinPlant
 from .plant_parameters import PlantParameters
@@ -110,7 +111,8 @@ class ClosedLoopModel:
                                  'reference')
             object.__setattr__(self, 'measured', e)
 
-    def plant_parameters(self, theta, bases, coulomb_velocity, phi, nonlinearity='atanh'):
+    def plant_parameters(self, theta, bases, coulomb_velocity, phi, nonlinearity='atanh',
+                         ripple_period=RIPPLE_PERIOD):
         """
         Return the model plant's parameters.
 
@@ -131,6 +133,11 @@ class ClosedLoopModel:
         nonlinearity : str
             The output nonlinearity whose saturation the plant has: ``atanh``
             (tanh), ``algebraic``, ``identity`` (none).
+        ripple_period : float
+            P [m] of the ripple gains ``c_s``, ``c_c``: the model's force
+            constant ``Kf (1 + a sin(2 pi p / P + phase))`` with ``a = hypot(c_s,
+            c_c)``, ``phase = atan2(c_c, c_s)`` plus ``2 pi r_0 / P`` (the model
+            plant starts at 0, the reference at ``r_0``).
 
         Returns
         -------
@@ -145,6 +152,13 @@ class ClosedLoopModel:
                         'flex_damping': c1 / (2.0 * math.sqrt(c2))}
         elif c1 > 0.0:
             dynamics = {'current_loop_bandwidth_hz': 1.0 / (2.0 * math.pi * c1)}
+        gains = dict(zip(tuple(bases), np.asarray(theta, dtype=float).tolist()))
+        c_s, c_c = gains.get('ripple_sin', 0.0), gains.get('ripple_cos', 0.0)
+        if c_s or c_c:
+            dynamics.update(
+                ripple_amplitude=math.hypot(c_s, c_c), ripple_period=float(ripple_period),
+                ripple_phase=math.atan2(c_c, c_s)
+                + 2.0 * math.pi * float(self.reference[0]) / ripple_period)
         if nonlinearity not in _SHAPES:
             raise ValueError(f'the closed-loop model has no saturation for {nonlinearity!r}')
         kf = self.motor_constant
@@ -157,7 +171,8 @@ class ClosedLoopModel:
             friction_smoothing_velocity=float(coulomb_velocity),
             delay_samples=self.drive_delay, **dynamics)
 
-    def error(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity='atanh'):
+    def error(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity='atanh',
+              ripple_period=RIPPLE_PERIOD):
         """
         Simulate one trial of the model loop; return its tracking error.
 
@@ -165,7 +180,7 @@ class ClosedLoopModel:
         ----------
         feedforward : numpy.ndarray
             f [A], shape ``(N,)`` (f_NOILC).
-        theta, bases, coulomb_velocity, phi, nonlinearity
+        theta, bases, coulomb_velocity, phi, nonlinearity, ripple_period
             The model, see :meth:`plant_parameters`.
 
         Returns
@@ -180,7 +195,7 @@ class ClosedLoopModel:
         if f.shape != r.shape or not np.all(np.isfinite(f)):
             raise ValueError('the feedforward must be finite and as long as the reference')
         plant = HammersteinPlant(self.plant_parameters(theta, bases, coulomb_velocity, phi,
-                                                       nonlinearity))
+                                                       nonlinearity, ripple_period))
         feedback = DiscreteFeedback.from_gains(self.gains, self.sample_time)
         delay = CommandDelay(self.loop_delay)
         update, push, advance = feedback.update, delay.push, plant.advance
@@ -196,12 +211,14 @@ class ClosedLoopModel:
             y = advance(push(u))
         return out
 
-    def misfit(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity='atanh'):
+    def misfit(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity='atanh',
+               ripple_period=RIPPLE_PERIOD):
         """
         Return the simulated minus the measured error of the trial [m] (the output error).
 
         Parameters are those of :meth:`error`; without ``measured`` this is the
         simulated error itself.
         """
-        e = self.error(feedforward, theta, bases, coulomb_velocity, phi, nonlinearity)
+        e = self.error(feedforward, theta, bases, coulomb_velocity, phi, nonlinearity,
+                       ripple_period)
         return e if self.measured is None else e - self.measured

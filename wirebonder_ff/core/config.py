@@ -67,6 +67,7 @@ class Config:
             friction_smoothing_velocity=p['friction.smoothing_velocity'],
             ripple_amplitude=p['force_ripple.amplitude'],
             ripple_period=p['force_ripple.period'],
+            ripple_phase=p['force_ripple.phase'],
             current_loop_bandwidth_hz=p['current_loop.bandwidth_hz'],
             delay_samples=p['delay_samples'])
 

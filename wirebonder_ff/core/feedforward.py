@@ -249,7 +249,8 @@ def compute_feedforward(spec, r, sample_time, delay_samples=0):
         return f.copy(), 0
     ahead = preview(r, delay_samples + spec.preview_samples)
     if spec.inverse == 'simulated':
-        x = simulated_inverse(ahead, sample_time, spec.theta, spec.bases, spec.coulomb_velocity)
+        x = simulated_inverse(ahead, sample_time, spec.theta, spec.bases, spec.coulomb_velocity,
+                              spec.ripple_period)
         return (x, 0) if spec.mode == 'linear' else spec.h()(x)
     basis = feedforward_basis(ahead, sample_time, spec.bases, spec.coulomb_velocity,
                               spec.ripple_period)

@@ -168,6 +168,10 @@ CANDIDATES = {
                              **_EST),
     'inverse_flex': ModelSpec('inverse_flex', _VAC + ('jerk', 'snap'), 'atanh',
                               inverse='simulated', **_EST),
+    'inverse_ripple': ModelSpec('inverse_ripple', _VAC + RIPPLE_BASES, 'atanh',
+                                inverse='simulated', **_EST),
+    'inverse_full': ModelSpec('inverse_full', _VAC + ('jerk', 'snap') + RIPPLE_BASES,
+                              'algebraic', inverse='simulated', **_EST),
 }
 
 #: The default ``fit.candidates``: the paper's model, the linear one it replaces, one model
@@ -186,7 +190,7 @@ DEFAULT_CANDIDATES = tuple(CANDIDATES[k] for k in
                            ('paper', 'linear', 'coulomb', 'algebraic', 'coulomb_algebraic',
                             'coulomb_monotone', 'monotone8', 'jerk', 'flex', 'coulomb_flex',
                             'ripple', 'full', 'inverse', 'inverse_algebraic', 'inverse_lag',
-                            'inverse_flex'))
+                            'inverse_flex', 'inverse_ripple', 'inverse_full'))
 
 
 def parse_candidate(text):
@@ -261,7 +265,8 @@ def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
     h = nonlinearity if not isinstance(nonlinearity, str) else \
         make_nonlinearity(nonlinearity, params)
     if inverse == 'simulated':
-        return h(simulated_inverse(r, sample_time, theta, bases, coulomb_velocity), margin)
+        return h(simulated_inverse(r, sample_time, theta, bases, coulomb_velocity,
+                                   ripple_period), margin)
     if inverse != 'bases':
         raise ValueError(f'inverse {inverse!r} must be one of {", ".join(INVERSES)}')
     basis = feedforward_basis(r, sample_time, bases, coulomb_velocity, ripple_period)
@@ -671,6 +676,12 @@ VS_FACTOR = 3.0
 #: Highest flexible mode of a simulated inverse with ``snap``, as a fraction of Nyquist.
 MODE_LIMIT = 0.9
 
+#: Largest ripple gain |c_s|, |c_c| of a simulated inverse (the model plant's a < 1).
+RIPPLE_LIMIT = 0.5
+
+#: The output-error fit keeps the ripple period within this factor of the rows' estimate.
+PERIOD_FACTOR = 1.2
+
 #: Scaled residual per sample of a model plant outside what the core plant integrates
 #: (the scaled residuals of a fit are those of ``SP_hat f_NOILC`` normalised to rms 1).
 OUTSIDE_PENALTY = 1e3
@@ -686,6 +697,7 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
         raise ValueError(f'model {spec.name}: the closed-loop model has '
                          f'{closed_loop.reference.size} samples, the data {r.size}')
     estimate_vs = 'coulomb' in spec.bases and spec.coulomb_velocity == 0.0
+    estimate_period = spec.ripple and spec.ripple_period == 0.0
     origin = 'the given fit' if start is not None else 'the fit of the same bases as rows'
     if start is None:
         # The same bases as rows of the reference: theta, phi and v_s to start from.
@@ -713,6 +725,10 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
         if name in index:  # the model plant's damping, friction and lag are >= 0
             lower[index[name]] = 0.0
             theta0[index[name]] = max(theta0[index[name]], 0.0)
+    for name in RIPPLE_BASES:
+        if name in index:  # the model plant's ripple amplitude hypot(c_s, c_c) < 1
+            lower[index[name]], upper[index[name]] = -RIPPLE_LIMIT, RIPPLE_LIMIT
+            theta0[index[name]] = min(max(theta0[index[name]], -RIPPLE_LIMIT), RIPPLE_LIMIT)
     if 'snap' in index:
         # The model plant's mode 1 / sqrt(c2) below MODE_LIMIT x Nyquist, with room for m.
         w_max = 2.0 * math.pi * MODE_LIMIT * 0.5 / sp.sample_time
@@ -723,6 +739,11 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
         p0.append([math.log(vs0)])
         lo.append([math.log(vs_lo)])
         hi.append([math.log(vs_hi)])
+    period0 = start.ripple_period if spec.ripple_period == 0.0 else spec.ripple_period
+    if estimate_period:
+        p0.append([math.log(period0)])
+        lo.append([math.log(period0 / PERIOD_FACTOR)])
+        hi.append([math.log(period0 * PERIOD_FACTOR)])
     if with_phi:
         phi_lo, phi_hi = phi_range[0] * peak, phi_range[1] * peak
         phi0 = min(max(phi0, phi_lo * 1.001), phi_hi)
@@ -737,16 +758,19 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
     energy = float(np.sum((sp_f if wsel is None else sp_f * wsel) ** 2))  # ||SP_hat f||^2
     scale = 1.0 / max(math.sqrt(energy / max(int(select.sum()), 1)), 1e-300)
 
+    i_period = nb + int(estimate_vs)
+
     def split(p):
         vs = math.exp(p[nb]) if estimate_vs else (spec.coulomb_velocity or vs0)
+        period = math.exp(p[i_period]) if estimate_period else period0
         phi = math.exp(p[-1]) if with_phi else None
-        return p[:nb], vs, phi
+        return p[:nb], vs, phi, period
 
     def fun(p):
-        theta, vs, phi = split(p)
+        theta, vs, phi, period = split(p)
         try:
             e = closed_loop.misfit(f_target, theta, spec.bases, vs, phi,
-                                   spec.nonlinearity)[select]
+                                   spec.nonlinearity, period)[select]
         except ValueError:
             # A model plant the core cannot integrate (e.g. friction too stiff for its
             # sub-steps): a cost far above any trial's, so the trust region steps back.
@@ -756,7 +780,7 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
     sol = least_squares(fun, np.clip(p0, lo, hi), bounds=(lo, hi), method='trf',
                         x_scale=np.maximum(np.abs(p0), 1e-6) * 1e-2, diff_step=1e-7,
                         xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=SIMULATED_EVALUATIONS)
-    theta, vs, phi = split(sol.x)
+    theta, vs, phi, period = split(sol.x)
     cost_scaled = float(sol.fun @ sol.fun)
     dof = max(int(select.sum()) - sol.x.size, 1)
     std = {}
@@ -766,16 +790,20 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
         std = {'theta': [float(v) for v in sd[:nb]]}
         if estimate_vs:
             std['coulomb_velocity'] = float(vs * sd[nb])
+        if estimate_period:
+            std['ripple_period'] = float(period * sd[i_period])
         if with_phi:
             std['phi'] = float(phi * sd[-1])
     except np.linalg.LinAlgError:
         pass
     h = make_nonlinearity(spec.nonlinearity, {'phi': phi} if with_phi else None)
-    _, clipped = h(simulated_inverse(r, sp.sample_time, theta, spec.bases, vs), margin)
+    _, clipped = h(simulated_inverse(r, sp.sample_time, theta, spec.bases, vs, period),
+                   margin)
     cost = cost_scaled / scale ** 2
     return ModelFit(spec=spec, theta=np.asarray(theta, dtype=float), nonlinearity=h,
                     cost=cost, relative_cost=cost / max(energy, 1e-300),
                     std=std, clipped=int(clipped), coulomb_velocity=float(vs),
+                    ripple_period=float(period),
                     grid={'evaluations': int(sol.nfev), 'start': origin})
 
 
@@ -813,6 +841,6 @@ def predicted_error(fit, sp, f_target, r, closed_loop=None, margin=DOMAIN_MARGIN
                              'closed-loop model')
         phi = fit.nonlinearity.parameters().get('phi')
         return closed_loop.misfit(f_target, fit.theta, fit.spec.bases, fit.coulomb_velocity,
-                                  phi, fit.spec.nonlinearity)
+                                  phi, fit.spec.nonlinearity, fit.ripple_period)
     f, _ = fit.feedforward(r, sp.sample_time, margin)
     return sp.apply(np.asarray(f_target, dtype=float) - f)

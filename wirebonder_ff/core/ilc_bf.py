@@ -75,7 +75,7 @@ class BasisIlc:
             if theta0 is None:
                 raise ValueError('ILC-BF of a simulated inverse needs theta0 (its Jacobian)')
             self.basis = inverse_jacobian(r, sp.sample_time, theta0, bases,
-                                          coulomb_velocity)[1]
+                                          coulomb_velocity, ripple_period)[1]
         else:
             self.basis = feedforward_basis(r, sp.sample_time, bases, coulomb_velocity,
                                            ripple_period)

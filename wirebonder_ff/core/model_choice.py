@@ -244,7 +244,8 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
     for spec in rows + simulated:
         if spec.simulated:
             best_rows = _best(fits, tie, slack)  # fits holds the rows only so far
-            if 'coulomb' not in fits[best_rows].spec.bases:
+            if 'coulomb' not in fits[best_rows].spec.bases or \
+                    not _supported(spec, fits.values()):
                 not_fitted.append(spec.name)
                 continue
         fit = fit_model(sp, f_target, r, spec, margin=margin, closed_loop=closed_loop)
@@ -307,11 +308,31 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
                       'only when the models of rows choose Coulomb friction, its held-out '
                       f'misfit within {ADEQUACY:g} x the NOILC rms, and then by the same rule')
     if not_fitted:
-        criterion += f'; not fitted (no Coulomb friction chosen): {", ".join(not_fitted)}'
+        criterion += (f'; not fitted (no Coulomb friction chosen, or a lag, mode or ripple '
+                      f'no significant model of rows has): {", ".join(not_fitted)}')
     if left_out:
         why = simulated_reason or 'no closed-loop model for their output error'
         criterion += f'; left out ({why}): {", ".join(left_out)}'
     return ModelChoice(fits=fits, best=best, folds=folds, tie=float(tie), criterion=criterion)
+
+
+def _supported(spec, row_fits):
+    """
+    Whether the data support every basis of a simulated model beyond its rigid body.
+
+    Its lag / mode (``jerk``, ``snap``) and ripple bases must each be in a model of rows
+    whose added bases are significant: the output-error fits cost a simulated trial per
+    evaluation, and a lag or ripple the rows find nothing of is not fitted.
+    """
+    found = set()
+    for fit in row_fits:
+        if fit.cv.get('significant'):
+            found.update(fit.spec.bases)
+    return all(b in found for b in spec.bases if b not in _RIGID)
+
+
+#: The bases of a simulated inverse's rigid body with friction (see :func:`_supported`).
+_RIGID = ('velocity', 'acceleration', 'coulomb')
 
 
 def _adequate(misfit_rms, noise_rms):

@@ -103,6 +103,8 @@ PARAMETERS = {
         _p('force_ripple.amplitude', 0.0, 'force ripple a [-], Kf(x) = Kf (1 + a sin(2 pi x '
            '/ period)), 0 = off', 0.0, 0.99),
         _p('force_ripple.period', 0.03, 'force ripple spatial period [m]', 1e-6, 10.0),
+        _p('force_ripple.phase', 0.0, 'force ripple phase at the encoder zero [rad], '
+           'Kf(x) = Kf (1 + a sin(2 pi x / period + phase))', -10.0, 10.0),
         _p('current_loop.bandwidth_hz', 0.0, 'bandwidth of the first-order current loop '
            '[Hz], 0 = ideal', 0.0, 1e6),
         _p('delay_samples', 0, 'transport delay of the command inside the drive [samples]',

@@ -20,7 +20,7 @@ off the plant is exactly the one above, computed by the same code):
   a first-order lag, ``di/dt = w_c (g(u_applied) - i)``, ``w_c = 2 pi
   current_loop_bandwidth_hz`` (the -3 dB bandwidth);
 - force ripple: the motor constant depends on the position p of the mass,
-  ``Kf(p) = Kf (1 + a sin(2 pi p / P_r))``;
+  ``Kf(p) = Kf (1 + a sin(2 pi p / P_r + phase))``;
 - Coulomb friction ``F_c tanh(v / v_s)`` (the sign of the velocity, smoothed
   over ``v_s``) on top of the viscous ``d v``.
 
@@ -297,6 +297,7 @@ class HammersteinPlant:
         m = params.mass
         self._ripple_gain = params.motor_constant * params.ripple_amplitude / m
         self._ripple_k = 2.0 * math.pi / params.ripple_period
+        self._ripple_phase = float(params.ripple_phase)
         self._friction = params.friction_coulomb / m
         self._vs = params.friction_smoothing_velocity
         self._z = [0.0] * (n + 1)
@@ -308,7 +309,8 @@ class HammersteinPlant:
         """Nonlinear acceleration n(z) [m/s^2]: ripple and Coulomb friction."""
         acc = 0.0
         if self._ripple_gain:
-            acc += self._ripple_gain * math.sin(self._ripple_k * z[0]) * z[self._i_index]
+            acc += self._ripple_gain * math.sin(self._ripple_k * z[0] + self._ripple_phase) \
+                * z[self._i_index]
         if self._friction:
             acc -= self._friction * math.tanh(z[1] / self._vs)
         return acc

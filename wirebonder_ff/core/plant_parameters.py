@@ -86,10 +86,12 @@ class PlantParameters:
         Velocity v_s [m/s] over which the sign of the friction is smoothed,
         ``F_c tanh(v / v_s)``.
     ripple_amplitude : float
-        Relative force ripple a [-], ``Kf(p) = Kf (1 + a sin(2 pi p / P_r))``, ``< 1``;
-        0 disables it.
+        Relative force ripple a [-], ``Kf(p) = Kf (1 + a sin(2 pi p / P_r + phase))``,
+        ``< 1``; 0 disables it.
     ripple_period : float
         Its spatial period P_r [m].
+    ripple_phase : float
+        Its phase at the encoder's zero [rad].
     current_loop_bandwidth_hz : float
         Bandwidth of the first-order current loop [Hz]; 0 = ideal (no lag).
     delay_samples : int
@@ -115,6 +117,7 @@ class PlantParameters:
     friction_smoothing_velocity: float = 1e-3
     ripple_amplitude: float = 0.0
     ripple_period: float = 0.03
+    ripple_phase: float = 0.0
     current_loop_bandwidth_hz: float = 0.0
     delay_samples: int = 0
 
@@ -158,6 +161,8 @@ class PlantParameters:
         for name, value in positive.items():
             if isinstance(value, bool) or not (value > 0.0) or not math.isfinite(value):
                 raise ValueError(f'{name} = {value!r} must be finite and > 0')
+        if isinstance(self.ripple_phase, bool) or not math.isfinite(self.ripple_phase):
+            raise ValueError(f'ripple_phase = {self.ripple_phase!r} must be finite')
         if self.ripple_amplitude >= 1.0:
             raise ValueError(f'ripple_amplitude = {self.ripple_amplitude!r} must be < 1 '
                              '(the force constant Kf (1 + a sin) must not change sign)')

@@ -42,9 +42,11 @@ import math
 
 import numpy as np
 
+from .bases import RIPPLE_FLOOR, RIPPLE_PERIOD
+
 __all__ = ['INVERSES', 'INVERSE_BASES', 'SATURATED', 'NEAR_REST', 'STIFF_STEP',
            'check_inverse_bases', 'output_dynamics', 'prefiltered_reference',
-           'simulated_inverse', 'inverse_jacobian']
+           'ripple_modulation', 'simulated_inverse', 'inverse_jacobian']
 
 #: How a feedforward computes the input x of h: ``bases`` (the rows ``Psi(r) theta``) or
 #: ``simulated`` (:func:`simulated_inverse`); ``feedforward.inverse``,
@@ -52,8 +54,13 @@ __all__ = ['INVERSES', 'INVERSE_BASES', 'SATURATED', 'NEAR_REST', 'STIFF_STEP',
 INVERSES = ('bases', 'simulated')
 
 #: The bases whose gains the simulated inverse holds (``acceleration`` required); ``jerk``
-#: and ``snap`` are the output dynamics (:func:`output_dynamics`).
-INVERSE_BASES = ('velocity', 'acceleration', 'coulomb', 'jerk', 'snap')
+#: and ``snap`` are the output dynamics (:func:`output_dynamics`), ``ripple_sin`` and
+#: ``ripple_cos`` a force ripple (:func:`ripple_modulation`).
+INVERSE_BASES = ('velocity', 'acceleration', 'coulomb', 'jerk', 'snap', 'ripple_sin',
+                 'ripple_cos')
+
+#: The force-ripple gains of a simulated inverse: ``Kf(p) = Kf (1 + c_s sin + c_c cos)``.
+_RIPPLE = ('ripple_sin', 'ripple_cos')
 
 #: ``|v| / v_s`` beyond which tanh(v / v_s) is taken as its sign (1 - 8e-18 at 20).
 SATURATED = 20.0
@@ -114,7 +121,46 @@ def check_inverse_bases(bases, theta):
         if gains.get(name, 0.0) < 0.0:
             raise ValueError(f'feedforward.inverse simulated: the {name} gain = '
                              f'{gains[name]!r} must be >= 0 (a lag or a mode)')
+    if math.hypot(gains.get('ripple_sin', 0.0), gains.get('ripple_cos', 0.0)) >= 1.0:
+        raise ValueError('feedforward.inverse simulated: the ripple amplitude '
+                         'hypot(ripple_sin, ripple_cos) must be < 1')
     return out
+
+
+def ripple_modulation(rm, bases, theta, ripple_period=RIPPLE_PERIOD):
+    """
+    Return the relative force constant ``1 + c_s sin + c_c cos`` over each hold interval.
+
+    ``c_s``, ``c_c`` are the gains of ``ripple_sin`` / ``ripple_cos``: the model's motor
+    constant is ``Kf (1 + c_s sin(2 pi p / P) + c_c cos(2 pi p / P))``, taken at the
+    mass reference's midpoint ``(rm_k + rm_k+1) / 2`` of the interval, as the ripple
+    rows do (:func:`~wirebonder_ff.core.bases.feedforward_basis`); at least
+    :data:`~wirebonder_ff.core.bases.RIPPLE_FLOOR`.
+
+    Parameters
+    ----------
+    rm : numpy.ndarray
+        Mass reference [m], shape ``(N,)``.
+    bases, theta
+        As :func:`check_inverse_bases`.
+    ripple_period : float
+        P [m], > 0.
+
+    Returns
+    -------
+    numpy.ndarray or None
+        Shape ``(N,)`` [-]; None without ripple gains.
+
+    """
+    gains = dict(zip(tuple(bases), np.asarray(theta, dtype=float).tolist()))
+    if not any(b in gains for b in _RIPPLE):
+        return None
+    if not (math.isfinite(ripple_period) and ripple_period > 0.0):
+        raise ValueError(f'ripple_period = {ripple_period!r} must be finite and > 0')
+    mid = np.pi * (rm + np.append(rm[1:], rm[-1])) / ripple_period  # 2 pi rbar / P
+    out = 1.0 + gains.get('ripple_sin', 0.0) * np.sin(mid) + \
+        gains.get('ripple_cos', 0.0) * np.cos(mid)
+    return np.maximum(out, RIPPLE_FLOOR)
 
 
 def output_dynamics(bases, theta):
@@ -194,7 +240,8 @@ def _linear_interval(ts, theta_v, theta_m):
     return math.exp(z), e1, e2
 
 
-def simulated_inverse(r, sample_time, theta, bases=INVERSE_BASES, coulomb_velocity=1e-3):
+def simulated_inverse(r, sample_time, theta, bases=INVERSE_BASES, coulomb_velocity=1e-3,
+                      ripple_period=RIPPLE_PERIOD):
     """
     Position deadbeat input of the rigid body with Coulomb friction for a reference.
 
@@ -212,6 +259,9 @@ def simulated_inverse(r, sample_time, theta, bases=INVERSE_BASES, coulomb_veloci
         Subset of :data:`INVERSE_BASES`, with ``acceleration``.
     coulomb_velocity : float
         Smoothing velocity v_s [m/s], > 0 (used with ``coulomb``).
+    ripple_period : float
+        Period P [m] of the ripple gains, > 0 (used with ``ripple_sin`` /
+        ``ripple_cos``).
 
     Returns
     -------
@@ -219,7 +269,9 @@ def simulated_inverse(r, sample_time, theta, bases=INVERSE_BASES, coulomb_veloci
         x [A], shape ``(N,)``: ``x_k`` held over ``[t_k, t_k+1]`` brings the model
         to ``rm_k+1``; the last sample holds the model at ``rm_N-1``. ``rm`` is
         r itself, or with ``jerk`` / ``snap`` the mass reference of the output
-        dynamics (:func:`prefiltered_reference`, :func:`output_dynamics`).
+        dynamics (:func:`prefiltered_reference`, :func:`output_dynamics`). With
+        ripple gains the current is divided by the interval's relative force
+        constant (:func:`ripple_modulation`).
 
     """
     theta_v, theta_m, theta_c = check_inverse_bases(bases, theta)
@@ -273,7 +325,8 @@ def simulated_inverse(r, sample_time, theta, bases=INVERSE_BASES, coulomb_veloci
                 break  # the last step to first order: its square is below 1e-20
         out[k] = x
         y, v = y + dy + dy_dx * dx, v_end + dv_dx * dx
-    return out
+    modulation = ripple_modulation(r, bases, theta, ripple_period)
+    return out if modulation is None else out / modulation
 
 
 def _rk4_interval(v, x, h, substeps, theta_v, theta_m, theta_c, vs):
@@ -313,13 +366,13 @@ def _rk4_interval(v, x, h, substeps, theta_v, theta_m, theta_c, vs):
 
 
 def inverse_jacobian(r, sample_time, theta, bases=INVERSE_BASES, coulomb_velocity=1e-3,
-                     relative_step=1e-6):
+                     ripple_period=RIPPLE_PERIOD, relative_step=1e-6):
     """
     Return the simulated inverse and its derivatives with respect to theta.
 
     Parameters
     ----------
-    r, sample_time, theta, bases, coulomb_velocity
+    r, sample_time, theta, bases, coulomb_velocity, ripple_period
         As :func:`simulated_inverse`.
     relative_step : float
         Forward-difference step relative to ``|theta_i|`` (for a zero gain
@@ -335,15 +388,17 @@ def inverse_jacobian(r, sample_time, theta, bases=INVERSE_BASES, coulomb_velocit
 
     """
     theta = np.asarray(theta, dtype=float)
-    x = simulated_inverse(r, sample_time, theta, bases, coulomb_velocity)
+    x = simulated_inverse(r, sample_time, theta, bases, coulomb_velocity, ripple_period)
     jac = np.empty((theta.size, x.size))
     theta_m = abs(theta[list(bases).index('acceleration')]) if 'acceleration' in bases else 1.0
     ts = float(sample_time)
     for i, name in enumerate(bases):
         # A zero gain steps by its scale: theta_m times Ts per derivative beyond the second.
-        floor = theta_m * {'jerk': ts, 'snap': ts * ts}.get(name, 1.0)
+        floor = 1e-2 if name in _RIPPLE else \
+            theta_m * {'jerk': ts, 'snap': ts * ts}.get(name, 1.0)
         step = relative_step * max(abs(theta[i]), floor)
         moved = theta.copy()
         moved[i] += step
-        jac[i] = (simulated_inverse(r, sample_time, moved, bases, coulomb_velocity) - x) / step
+        jac[i] = (simulated_inverse(r, sample_time, moved, bases, coulomb_velocity,
+                                    ripple_period) - x) / step
     return x, jac
