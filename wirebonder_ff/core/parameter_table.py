@@ -186,7 +186,8 @@ PARAMETERS = {
         _p('feedforward.inverse', 'bases', 'input x of h: bases (Psi(r) theta) or simulated '
            '(the sample-by-sample inverse of the rigid body with Coulomb friction of the '
            "velocity, acceleration, coulomb gains along r + c1 r' + c2 r'', c1, c2 the "
-           'jerk, snap gains over the acceleration gain, computed at start_trial)',
+           'jerk, snap gains over the acceleration gain, divided by 1 + c . w of the ripple '
+           'gains, computed at start_trial)',
            choices=FEEDFORWARD_INVERSES),
         _p('monitoring.publish', True, 'publish reference, tracking_error, feedforward'),
         _p('diagnostics_period', 1.0, 'period of diagnostics messages [s]', 0.05, 60.0),

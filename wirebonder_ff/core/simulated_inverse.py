@@ -171,8 +171,8 @@ def output_dynamics(bases, theta):
     ``theta_j = theta_m c1`` and ``theta_s = theta_m c2``: the model's encoder
     follows its mass through ``1 / (1 + c1 s + c2 s^2)`` (a flexible mode
     ``c1 = 2 zeta / w``, ``c2 = 1 / w^2``; a current-loop lag ``c1 = 1 / w_c``,
-    ``c2 = 0``), and the inverse brings the mass along the pre-filtered
-    reference ``r + c1 r' + c2 r''`` (:func:`simulated_inverse`).
+    ``c2 = 0``, to first order), and the inverse brings the mass along the
+    pre-filtered reference ``r + c1 r' + c2 r''`` (:func:`simulated_inverse`).
 
     Parameters
     ----------
