@@ -443,3 +443,28 @@ def test_the_inverse_with_a_ripple_tracks_the_model_plant_with_that_ripple():
     without = _model_error(VAC, THETA, THETA + c, VAC + RIPPLE)
     assert with_ripple < 0.03 * without
     assert with_ripple < 1e-7
+
+
+def test_the_output_error_fit_recovers_a_ripple_and_the_controller_runs_it():
+    # Data of the model class: friction 5 % and a 3 % ripple over 20 mm at phase 0.7 rad,
+    # driven by its inverse; the fit starts from the coulomb + ripple rows (their period
+    # 0.2 % long over the 10 mm travel). Measured: amplitude and period to 1e-12.
+    c = (0.03 * math.cos(0.7), 0.03 * math.sin(0.7))
+    bases = VAC + RIPPLE
+    theta = THETA + c
+    sp, _, r_fit, model = friction_data()
+    x = simulated_inverse(r_fit, TS, theta, bases, VS, 0.02)
+    f = PHI * np.arctanh(x / PHI)
+    measured = model.error(f, theta, bases, VS, PHI, ripple_period=0.02)
+    data = ClosedLoopModel(model.reference, TS, model.gains, model.loop_delay, 0,
+                           model.motor_constant, model.u_max, measured=measured)
+    fit = fit_model(sp, f, r_fit, CANDIDATES['inverse_ripple'], closed_loop=data)
+    assert fit.theta[1] == pytest.approx(THETA[1], rel=1e-4)
+    assert math.hypot(*fit.theta[3:]) == pytest.approx(0.03, rel=1e-6)
+    assert math.atan2(fit.theta[4], fit.theta[3]) == pytest.approx(0.7, rel=1e-6)
+    assert fit.ripple_period == pytest.approx(0.02, rel=1e-6)
+    assert 'ripple_period' in fit.std
+    # the controller's feedforward from the model's parameters is the fit's own
+    f_fit, _ = fit.feedforward(r_fit, TS)
+    f_ctrl, _ = compute_feedforward(model_spec(fit), model.reference, TS, model.loop_delay)
+    assert np.array_equal(f_ctrl, f_fit)
