@@ -468,3 +468,17 @@ def test_the_output_error_fit_recovers_a_ripple_and_the_controller_runs_it():
     f_fit, _ = fit.feedforward(r_fit, TS)
     f_ctrl, _ = compute_feedforward(model_spec(fit), model.reference, TS, model.loop_delay)
     assert np.array_equal(f_ctrl, f_fit)
+
+
+def test_a_simulated_model_is_not_fitted_when_one_of_fewer_bases_explains_the_trial():
+    # Friction 5 % noise-free: `inverse` explains the trial to the noise, so `inverse_lag`
+    # (its bases and jerk, jerk significant among the rows) is not fitted; without a noise
+    # estimate nothing counts as explained and it is.
+    sp, f, r_fit, model = friction_data()
+    names = ('paper', 'coulomb', 'jerk', 'inverse', 'inverse_lag')
+    pruned = choose_model(sp, f, r_fit, names, closed_loop=model, noise_rms=2e-8)
+    assert pruned.fits['jerk'].cv['significant']
+    assert pruned.fits['inverse'].cv['adequate'] and 'inverse_lag' not in pruned.fits
+    assert 'explains the trial to the noise): inverse_lag' in pruned.criterion
+    full = choose_model(sp, f, r_fit, names, closed_loop=model)
+    assert 'inverse_lag' in full.fits and full.best == pruned.best == 'inverse'

@@ -245,7 +245,8 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
         if spec.simulated:
             best_rows = _best(fits, tie, slack)  # fits holds the rows only so far
             if 'coulomb' not in fits[best_rows].spec.bases or \
-                    not _supported(spec, fits.values()):
+                    not _supported(spec, fits.values()) or \
+                    _explained(spec, fits.values(), noise_rms):
                 not_fitted.append(spec.name)
                 continue
         fit = fit_model(sp, f_target, r, spec, margin=margin, closed_loop=closed_loop)
@@ -308,8 +309,9 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
                       'only when the models of rows choose Coulomb friction, its held-out '
                       f'misfit within {ADEQUACY:g} x the NOILC rms, and then by the same rule')
     if not_fitted:
-        criterion += (f'; not fitted (no Coulomb friction chosen, or a lag, mode or ripple '
-                      f'no significant model of rows has): {", ".join(not_fitted)}')
+        criterion += (f'; not fitted (no Coulomb friction chosen, a lag, mode or ripple no '
+                      f'significant model of rows has, or a simulated model of fewer bases '
+                      f'explains the trial to the noise): {", ".join(not_fitted)}')
     if left_out:
         why = simulated_reason or 'no closed-loop model for their output error'
         criterion += f'; left out ({why}): {", ".join(left_out)}'
@@ -329,6 +331,20 @@ def _supported(spec, row_fits):
         if fit.cv.get('significant'):
             found.update(fit.spec.bases)
     return all(b in found for b in spec.bases if b not in _RIGID)
+
+
+def _explained(spec, fits, noise_rms):
+    """
+    Whether a simulated model of fewer bases already explains the trial to the noise.
+
+    A model nested in ``spec`` (its bases a proper subset, the same saturation) whose
+    held-out misfit is within :data:`ADEQUACY`: ``spec`` could only fit the noise
+    better, and its output-error fits would cost a simulated trial per evaluation.
+    Without a noise estimate nothing counts as explained.
+    """
+    return noise_rms is not None and any(f.spec.simulated and f.cv.get('adequate') and
+               set(f.spec.bases) < set(spec.bases) and
+               f.spec.nonlinearity == spec.nonlinearity for f in fits)
 
 
 #: The bases of a simulated inverse's rigid body with friction (see :func:`_supported`).
