@@ -342,7 +342,9 @@ def _explained(spec, fits, noise_rms):
     better, and its output-error fits would cost a simulated trial per evaluation.
     Without a noise estimate nothing counts as explained.
     """
-    return noise_rms is not None and any(f.spec.simulated and f.cv.get('adequate') and
+    if noise_rms is None:
+        return False
+    return any(f.spec.simulated and f.cv.get('adequate') and
                set(f.spec.bases) < set(spec.bases) and
                f.spec.nonlinearity == spec.nonlinearity for f in fits)
 
