@@ -348,7 +348,9 @@ def test_a_trial_started_on_a_restarted_plant_aborts_at_once(tmp_path):
             plant.poll()
             ok, reply = client.trigger('controller/start_trial')
             assert ok, reply
-            assert spin_until(client.ros, lambda: records or refused, 20.0, 0.02,
+            # A whole task in lockstep, one round trip per sample: 60 s (4 s unloaded; once
+            # over 20 s in a full suite run).
+            assert spin_until(client.ros, lambda: records or refused, 60.0, 0.02,
                               plant.poll), client.logs()
             plant.close()
             plant = TestPlant(client.node, config, 'lockstep')  # from sample 0 again
@@ -364,7 +366,7 @@ def test_a_trial_started_on_a_restarted_plant_aborts_at_once(tmp_path):
             # The controller follows the new plant: the next trial runs on it.
             ok, reply = client.trigger('controller/start_trial')
             assert ok, reply
-            assert spin_until(client.ros, lambda: len(records) + len(refused) > 2, 20.0, 0.02,
+            assert spin_until(client.ros, lambda: len(records) + len(refused) > 2, 60.0, 0.02,
                               plant.poll), client.logs()
             plant.close()
     assert not refused, refused
