@@ -16,11 +16,13 @@ uncertainty is ``cov = (J^T J)^-1 K / (n - p)``.
 
 A model whose ``inverse`` is ``simulated`` replaces the velocity,
 acceleration and coulomb rows by the sample-by-sample inverse of the rigid body
-with Coulomb friction (:mod:`wirebonder_ff.core.simulated_inverse`). It is
-fitted by the output error of the training trial's closed loop through the
-model (:class:`~wirebonder_ff.core.closed_loop_model.ClosedLoopModel`, the
-reason in its docstring): from the fit of the same bases as rows, trust-region
-least squares on ``(theta, v_s, phi)`` with a forward-difference Jacobian.
+with Coulomb friction (:mod:`wirebonder_ff.core.simulated_inverse`; its jerk and
+snap gains a current-loop lag or a flexible mode, its ripple gains a force
+ripple). It is fitted by the output error of the training trial's closed loop
+through the model (:class:`~wirebonder_ff.core.closed_loop_model.ClosedLoopModel`,
+the reason in its docstring): from the fit of the same bases as rows,
+trust-region least squares on ``(theta, v_s, ripple period, phi)`` with a
+forward-difference Jacobian.
 
 The choice between them (:func:`~wirebonder_ff.core.model_choice.choose_model`)
 is by K-fold cross-validation over the moves of the training task, with a tie
@@ -183,7 +185,10 @@ CANDIDATES = {
 #: at once, the learned monotone inverse (4 knots with Coulomb friction, 8 without) for a
 #: saturation of no known shape, and the simulated inverse of the rigid body with Coulomb
 #: friction (``inverse``, ``inverse_algebraic``: what the friction does within the sample of
-#: a move start, which no row of the reference expresses). On the rigid stage jerk and snap
+#: a move start, which no row of the reference expresses), also with a lag, a mode or a
+#: ripple (``inverse_lag``, ``inverse_flex``, ``inverse_ripple``; 2.64 / 1.65 / 1.47 x the
+#: floor on 3 % friction with 2 kHz, 550 Hz, 2 % / 40 mm, where the rows gave 11.1 / 9.7 /
+#: 142 x) and all of it (``inverse_full``). On the rigid stage jerk and snap
 #: only fit f_NOILC's own small systematic errors: the choice rule (significance, noise
 #: tie) keeps them out.
 DEFAULT_CANDIDATES = tuple(CANDIDATES[k] for k in
