@@ -164,8 +164,12 @@ FRICTION_VARIANTS = (
                    flex_frequency_hz=550.0, flex_damping=0.03),
     _friction_with('friction_3pct_delay_1', 0.03, 'friction 3 %, one sample of drive delay',
                    delay_samples=1),
+    _friction_with('friction_3pct_current_loop_1khz', 0.03, 'friction 3 %, current loop 1 kHz',
+                   **{'current_loop.bandwidth_hz': 1000.0}),
     _friction_with('friction_3pct_current_loop_2khz', 0.03, 'friction 3 %, current loop 2 kHz',
                    **{'current_loop.bandwidth_hz': 2000.0}),
+    _friction_with('friction_3pct_current_loop_3khz', 0.03, 'friction 3 %, current loop 3 kHz',
+                   **{'current_loop.bandwidth_hz': 3000.0}),
     _friction_with('friction_3pct_ripple_2pct_40mm', 0.03, 'friction 3 %, ripple 2 % / 40 mm',
                    **{'force_ripple.amplitude': 0.02, 'force_ripple.period': 0.04}),
 )
