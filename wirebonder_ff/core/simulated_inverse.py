@@ -42,7 +42,7 @@ import math
 
 import numpy as np
 
-from .bases import RIPPLE_FLOOR, RIPPLE_PERIOD
+from .bases import feedforward_basis, RIPPLE_BASES, RIPPLE_FLOOR, RIPPLE_PERIOD
 
 __all__ = ['INVERSES', 'INVERSE_BASES', 'SATURATED', 'NEAR_REST', 'STIFF_STEP',
            'check_inverse_bases', 'output_dynamics', 'prefiltered_reference',
@@ -58,9 +58,6 @@ INVERSES = ('bases', 'simulated')
 #: ``ripple_cos`` a force ripple (:func:`ripple_modulation`).
 INVERSE_BASES = ('velocity', 'acceleration', 'coulomb', 'jerk', 'snap', 'ripple_sin',
                  'ripple_cos')
-
-#: The force-ripple gains of a simulated inverse: ``Kf(p) = Kf (1 + c_s sin + c_c cos)``.
-_RIPPLE = ('ripple_sin', 'ripple_cos')
 
 #: ``|v| / v_s`` beyond which tanh(v / v_s) is taken as its sign (1 - 8e-18 at 20).
 SATURATED = 20.0
@@ -153,14 +150,12 @@ def ripple_modulation(rm, bases, theta, ripple_period=RIPPLE_PERIOD):
 
     """
     gains = dict(zip(tuple(bases), np.asarray(theta, dtype=float).tolist()))
-    if not any(b in gains for b in _RIPPLE):
+    names = tuple(b for b in RIPPLE_BASES if b in gains)
+    if not names:
         return None
-    if not (math.isfinite(ripple_period) and ripple_period > 0.0):
-        raise ValueError(f'ripple_period = {ripple_period!r} must be finite and > 0')
-    mid = np.pi * (rm + np.append(rm[1:], rm[-1])) / ripple_period  # 2 pi rbar / P
-    out = 1.0 + gains.get('ripple_sin', 0.0) * np.sin(mid) + \
-        gains.get('ripple_cos', 0.0) * np.cos(mid)
-    return np.maximum(out, RIPPLE_FLOOR)
+    # The ripple rows themselves (they do not use the sample time).
+    rows = feedforward_basis(rm, 1.0, names, ripple_period=ripple_period)
+    return np.maximum(1.0 + np.array([gains[b] for b in names]) @ rows, RIPPLE_FLOOR)
 
 
 def output_dynamics(bases, theta):
@@ -394,7 +389,7 @@ def inverse_jacobian(r, sample_time, theta, bases=INVERSE_BASES, coulomb_velocit
     ts = float(sample_time)
     for i, name in enumerate(bases):
         # A zero gain steps by its scale: theta_m times Ts per derivative beyond the second.
-        floor = 1e-2 if name in _RIPPLE else \
+        floor = 1e-2 if name in RIPPLE_BASES else \
             theta_m * {'jerk': ts, 'snap': ts * ts}.get(name, 1.0)
         step = relative_step * max(abs(theta[i]), floor)
         moved = theta.copy()
