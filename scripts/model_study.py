@@ -10,10 +10,13 @@ mass-parameter spread, the best model's cross-validated cost over the paper
 model's, and the same figures for the paper's model. A variant whose run
 fails with a trial beyond error_limit is run again with ``--retry-error-limit``
 (say so when quoting it). ``--friction`` runs the friction plants beyond the
-catalogue (``plant_variants.FRICTION_VARIANTS``) instead.
+catalogue (``plant_variants.FRICTION_VARIANTS``) instead. ``--pole-pitch`` gives
+the learner the ripple period of each plant with a force ripple as
+``fit.ripple_period``, as a user who reads the motor's pole pitch off its data
+sheet would (the default: the period is estimated from the trials).
 
     python scripts/model_study.py [--only NAME ...] [--friction] [--ilc-bf chosen|all]
-                                  [--retry-error-limit M] [--json OUT]
+                                  [--pole-pitch] [--retry-error-limit M] [--json OUT]
 """
 
 import argparse
@@ -31,9 +34,17 @@ def _silent(*_args, **_kwargs):
     """Discard a progress message."""
 
 
-def _run(v, ilc_bf, error_limit):
+def _pole_pitch(v):
+    """Return the force ripple period of a variant's plant [m], 0 without a ripple."""
+    values = config_for(v).values['plant_simulator']
+    return values['force_ripple.period'] if values['force_ripple.amplitude'] > 0.0 else 0.0
+
+
+def _run(v, ilc_bf, error_limit, pole_pitch=False):
     controller = {} if error_limit is None else {'error_limit': error_limit}
-    config = config_for(v, None, controller)
+    base = {'ilc_learner': {'ros__parameters': {'fit.ripple_period': _pole_pitch(v)}}} \
+        if pole_pitch else None
+    config = config_for(v, base, controller)
     config.values['reproduce']['models.ilc_bf'] = ilc_bf
     driver = OfflineDriver(config)
     results = run_experiment(config, driver, _silent)
@@ -41,17 +52,18 @@ def _run(v, ilc_bf, error_limit):
     return results
 
 
-def study(v, ilc_bf, retry_error_limit):
+def study(v, ilc_bf, retry_error_limit, pole_pitch=False):
     """Run reproduce on one variant; return a row dict."""
     t0 = time.perf_counter()
-    row = {'name': v.name, 'error_limit': None, 'failure': None}
+    row = {'name': v.name, 'error_limit': None, 'failure': None,
+           'given_ripple_period': _pole_pitch(v) if pole_pitch else 0.0}
     try:
-        results = _run(v, ilc_bf, None)
+        results = _run(v, ilc_bf, None, pole_pitch)
     except (RuntimeError, ValueError) as err:
         row['first_failure'] = str(err)
         row['error_limit'] = retry_error_limit
         try:
-            results = _run(v, ilc_bf, retry_error_limit)
+            results = _run(v, ilc_bf, retry_error_limit, pole_pitch)
         except (RuntimeError, ValueError) as err2:
             row['failure'] = str(err2)
             row['seconds'] = time.perf_counter() - t0
@@ -110,6 +122,8 @@ def main(argv=None):
     parser.add_argument('--json', default=None, help='also write the rows here')
     parser.add_argument('--friction', action='store_true',
                         help='the friction plants of plant_variants.FRICTION_VARIANTS')
+    parser.add_argument('--pole-pitch', action='store_true',
+                        help="give the learner each plant's ripple period (fit.ripple_period)")
     args = parser.parse_args(argv)
     try:
         chosen = [variant(n) for n in args.only] if args.only else \
@@ -119,7 +133,7 @@ def main(argv=None):
     rows = []
     for v in chosen:
         print(f'{v.name}: {v.description}', file=sys.stderr, flush=True)
-        rows.append(study(v, args.ilc_bf, args.retry_error_limit))
+        rows.append(study(v, args.ilc_bf, args.retry_error_limit, args.pole_pitch))
     print_table(rows)
     if args.json is not None:
         with open(args.json, 'w', encoding='utf-8') as handle:

@@ -17,12 +17,13 @@ import pytest
 from wirebonder_ff.core.bases import feedforward_basis, feedforward_operator, operator_jacobian
 from wirebonder_ff.core.config import config_from_dict, feedforward_from, gains_from, task_from
 from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec, preview
-from wirebonder_ff.core.feedforward_models import (CANDIDATES, fit_model, model_feedforward,
-                                                   ModelFit, ModelSpec)
+from wirebonder_ff.core.feedforward_models import (CANDIDATES, DEFAULT_CANDIDATES, fit_model,
+                                                   model_feedforward, ModelFit, ModelSpec,
+                                                   with_ripple_period)
 from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.model_choice import _best, significance
 from wirebonder_ff.core.model_specs import controller_parameters, model_spec
-from wirebonder_ff.core.parameter_table import node_defaults
+from wirebonder_ff.core.parameter_table import check_value, node_defaults
 from wirebonder_ff.core.reference import task_reference, TaskSpec
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
 from wirebonder_ff.core.wiener import wiener_feedforward
@@ -115,6 +116,46 @@ def test_fit_estimates_the_ripple_period_and_gains_of_a_ripple_model():
     spec = model_spec(fit)
     assert spec.ripple_period == fit.ripple_period
     assert_allclose(compute_feedforward(spec, r, TS)[0], f, rtol=0, atol=1e-5 * np.ptp(f))
+
+
+def test_a_given_ripple_period_is_used_and_not_estimated():
+    """fit.ripple_period: the ripple models take it, theta comes back, a wrong one costs."""
+    r = task_reference(TaskSpec(distances=(0.01, 0.01), accelerations=(40.0, 80.0)), TS)
+    bases = ('velocity', 'acceleration', 'ripple_sin', 'ripple_cos')
+    theta = np.array([0.2, 0.06, 0.03, -0.04])
+    f, _ = model_feedforward(r, TS, bases, theta, 'atanh', {'phi': 10.0}, ripple_period=0.027)
+    specs = with_ripple_period(DEFAULT_CANDIDATES, 0.027)
+    for given, spec in zip(specs, DEFAULT_CANDIDATES):
+        assert given == (replace(spec, ripple_period=0.027) if spec.ripple else spec)
+        assert given.n_parameters == spec.n_parameters - int(spec.ripple)
+    assert with_ripple_period(['ripple'], 0.0) == [CANDIDATES['ripple']]
+    assert with_ripple_period([replace(CANDIDATES['ripple'], ripple_period=0.01)],
+                              0.027)[0].ripple_period == 0.01  # its own period stays
+
+    def learner(period):
+        out = FeedforwardLearner.from_parameters(
+            {**node_defaults('ilc_learner'), 'fit.grid_points': 8,
+             'fit.candidates': ['paper', 'ripple'], 'fit.ripple_period': period}, 1 / TS)
+        out.reference, out.feedforward = r, f
+        out.fit(TS, gains_from(node_defaults('controller')), 0)
+        return out.models
+
+    right = learner(0.027)
+    fit = right.fits['ripple']
+    assert fit.ripple_period == 0.027 and fit.n_parameters == 5 and right.best == 'ripple'
+    assert_allclose(fit.theta, theta, rtol=1e-6)
+    assert fit.relative_cost < 1e-12 and 'ripple_period' not in fit.std
+    wrong = learner(0.0297).fits['ripple']  # 10 % off: the fit cannot move it
+    assert wrong.ripple_period == 0.0297 and wrong.relative_cost > 1e3 * fit.relative_cost
+    for bad in (1e-9, -0.01, float('nan')):
+        with pytest.raises(ValueError, match='ripple period'):
+            with_ripple_period(DEFAULT_CANDIDATES, bad)
+        with pytest.raises(ValueError, match='ripple period'):
+            FeedforwardLearner.from_parameters(
+                {**node_defaults('ilc_learner'), 'fit.ripple_period': bad}, 1 / TS)
+    with pytest.raises(ValueError, match='fit.ripple_period = 1e-09 refused'):
+        check_value('ilc_learner', 'fit.ripple_period', 1e-9)
+    assert check_value('ilc_learner', 'fit.ripple_period', 0.0) == 0.0
 
 
 # ------------------------------------------------------------------------- choice

@@ -389,12 +389,12 @@ def test_a_model_plant_the_core_cannot_integrate_does_not_end_the_fit():
     class Refusing(ClosedLoopModel):
 
         def misfit(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity,
-                   ripple_period):
+                   ripple_period, current_lag):
             calls.append(theta[2] > 0.999 * THETA[2])
             if calls[-1]:
                 raise ValueError('friction_smoothing_velocity is too small')
             return super().misfit(feedforward, theta, bases, coulomb_velocity, phi,
-                                  nonlinearity, ripple_period)
+                                  nonlinearity, ripple_period, current_lag)
 
     calls = []
     refusing = Refusing(model.reference, TS, model.gains, model.loop_delay, 0,

@@ -42,10 +42,48 @@ from .plant_parameters import PlantParameters
 from .simulated_inverse import check_inverse_bases, output_dynamics
 from .trials import CommandDelay
 
-__all__ = ['ClosedLoopModel']
+__all__ = ['ClosedLoopModel', 'split_dynamics']
 
 #: Saturation shapes of the model plant, by the output nonlinearity that inverts them.
 _SHAPES = {'atanh': 'tanh', 'algebraic': 'algebraic', 'identity': 'tanh'}
+
+
+def split_dynamics(c1, c2, lag):
+    """
+    Split output dynamics ``1 + c1 s + c2 s^2`` into a lag and a mode.
+
+    ``(1 + tau s)(1 + a s + b s^2) = 1 + (tau + a) s + (b + tau a) s^2 + tau b s^3``:
+    to second order ``a = c1 - tau``, ``b = c2 - tau a``.
+
+    Parameters
+    ----------
+    c1 : float
+        First-order coefficient [s].
+    c2 : float
+        Second-order coefficient [s^2].
+    lag : float
+        tau [s], > 0.
+
+    Returns
+    -------
+    w : float
+        The mode's angular frequency ``1 / sqrt(b)`` [rad/s].
+    zeta : float
+        Its relative damping ``a w / 2`` [-].
+
+    Raises
+    ------
+    ValueError
+        Unless ``0 < tau <= c1`` and ``b > 0``.
+
+    """
+    a = c1 - lag
+    b = c2 - lag * a
+    if not (lag > 0.0 and a >= 0.0 and b > 0.0 and math.isfinite(b)):
+        raise ValueError(f'a lag of {lag!r} s does not split the output dynamics c1 = {c1!r} s, '
+                         f'c2 = {c2!r} s^2 into a lag and a mode')
+    w = 1.0 / math.sqrt(b)
+    return w, 0.5 * a * w
 
 
 @dataclass(frozen=True)
@@ -112,7 +150,7 @@ class ClosedLoopModel:
             object.__setattr__(self, 'measured', e)
 
     def plant_parameters(self, theta, bases, coulomb_velocity, phi, nonlinearity='atanh',
-                         ripple_period=RIPPLE_PERIOD):
+                         ripple_period=RIPPLE_PERIOD, current_lag=0.0):
         """
         Return the model plant's parameters.
 
@@ -138,16 +176,31 @@ class ClosedLoopModel:
             constant ``Kf (1 + a sin(2 pi p / P + phase))`` with ``a = hypot(c_s,
             c_c)``, ``phase = atan2(c_c, c_s)`` plus ``2 pi r_0 / P`` (the model
             plant starts at 0, the reference at ``r_0``).
+        current_lag : float
+            tau [s] of a current-loop lag besides the mode (needs ``snap``; 0:
+            none): the output dynamics ``1 + c1 s + c2 s^2`` are then split as
+            ``(1 + tau s)(1 + a s + b s^2)`` to second order, ``a = c1 - tau``,
+            ``b = c2 - tau a``, the mode ``w = 1 / sqrt(b)``, ``zeta = a w / 2``
+            (:func:`split_dynamics`).
 
         Returns
         -------
         wirebonder_ff.core.plant_parameters.PlantParameters
 
+        Raises
+        ------
+        ValueError
+            For gains no such plant has (e.g. a lag beyond ``c1``).
+
         """
         theta_v, theta_m, theta_c = check_inverse_bases(bases, theta)
         c1, c2 = output_dynamics(bases, theta)
         dynamics = {}
-        if c2 > 0.0:
+        if current_lag > 0.0:
+            w, zeta = split_dynamics(c1, c2, current_lag)
+            dynamics = {'flex_frequency_hz': w / (2.0 * math.pi), 'flex_damping': zeta,
+                        'current_loop_bandwidth_hz': 1.0 / (2.0 * math.pi * current_lag)}
+        elif c2 > 0.0:
             dynamics = {'flex_frequency_hz': 1.0 / (2.0 * math.pi * math.sqrt(c2)),
                         'flex_damping': c1 / (2.0 * math.sqrt(c2))}
         elif c1 > 0.0:
@@ -172,7 +225,7 @@ class ClosedLoopModel:
             delay_samples=self.drive_delay, **dynamics)
 
     def error(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity='atanh',
-              ripple_period=RIPPLE_PERIOD):
+              ripple_period=RIPPLE_PERIOD, current_lag=0.0):
         """
         Simulate one trial of the model loop; return its tracking error.
 
@@ -180,7 +233,7 @@ class ClosedLoopModel:
         ----------
         feedforward : numpy.ndarray
             f [A], shape ``(N,)`` (f_NOILC).
-        theta, bases, coulomb_velocity, phi, nonlinearity, ripple_period
+        theta, bases, coulomb_velocity, phi, nonlinearity, ripple_period, current_lag
             The model, see :meth:`plant_parameters`.
 
         Returns
@@ -190,29 +243,52 @@ class ClosedLoopModel:
             ``r_0`` with the feedback state zero.
 
         """
+        return self.run(feedforward, theta, bases, coulomb_velocity, phi, nonlinearity,
+                        ripple_period, current_lag)[0]
+
+    def run(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity='atanh',
+            ripple_period=RIPPLE_PERIOD, current_lag=0.0):
+        """
+        Simulate one trial of the model loop; return its error and applied commands.
+
+        Parameters are those of :meth:`error`.
+
+        Returns
+        -------
+        e : numpy.ndarray
+            ``e_k = r_k - y_k`` [m], shape ``(N,)``.
+        u_applied : numpy.ndarray
+            The command the plant applied over ``[t_k, t_k+1]`` (the controller's
+            of ``loop_delay`` samples before, clipped at ``u_max``) [A], shape ``(N,)``,
+            as the trial records' ``u_applied`` row.
+
+        """
         f = np.asarray(feedforward, dtype=float)
         r = self.reference
         if f.shape != r.shape or not np.all(np.isfinite(f)):
             raise ValueError('the feedforward must be finite and as long as the reference')
         plant = HammersteinPlant(self.plant_parameters(theta, bases, coulomb_velocity, phi,
-                                                       nonlinearity, ripple_period))
+                                                       nonlinearity, ripple_period,
+                                                       current_lag))
         feedback = DiscreteFeedback.from_gains(self.gains, self.sample_time)
         delay = CommandDelay(self.loop_delay)
         update, push, advance = feedback.update, delay.push, plant.advance
         u_max = self.u_max
         rel = (r - r[0]).tolist()
         out = np.empty(r.size)
+        applied = np.empty(r.size)
         y = plant.measurement
         for k, (r_k, f_k) in enumerate(zip(rel, f.tolist())):
             e = r_k - y
             out[k] = e
             u = update(e) + f_k
             u = u_max if u > u_max else (-u_max if u < -u_max else u)
-            y = advance(push(u))
-        return out
+            applied[k] = a_k = push(u)
+            y = advance(a_k)
+        return out, applied
 
     def misfit(self, feedforward, theta, bases, coulomb_velocity, phi, nonlinearity='atanh',
-               ripple_period=RIPPLE_PERIOD):
+               ripple_period=RIPPLE_PERIOD, current_lag=0.0):
         """
         Return the simulated minus the measured error of the trial [m] (the output error).
 
@@ -220,5 +296,5 @@ class ClosedLoopModel:
         simulated error itself.
         """
         e = self.error(feedforward, theta, bases, coulomb_velocity, phi, nonlinearity,
-                       ripple_period)
+                       ripple_period, current_lag)
         return e if self.measured is None else e - self.measured

@@ -43,7 +43,8 @@ from .shape_search import search_scalar, SHAPE_RANGES
 from .simulated_inverse import INVERSE_BASES, INVERSES, simulated_inverse
 from .wiener import _validate_fit_data, DOMAIN_MARGIN, gauss_newton
 
-__all__ = ['ModelSpec', 'CANDIDATES', 'DEFAULT_CANDIDATES', 'parse_candidate',
+__all__ = ['ModelSpec', 'CANDIDATES', 'DEFAULT_CANDIDATES', 'LEAST_RIPPLE_PERIOD',
+           'check_ripple_period', 'with_ripple_period', 'parse_candidate',
            'ModelFit', 'fit_model', 'model_feedforward', 'predicted_error']
 
 #: Output nonlinearities a ``simulated`` model may have (those the model plant inverts).
@@ -75,6 +76,12 @@ class ModelSpec:
         ``bases`` (the rows of the reference) or ``simulated`` (the simulated
         inverse of the rigid body with friction; bases from velocity,
         acceleration, coulomb; h atanh, algebraic or identity).
+    current_lag : float or None
+        A simulated inverse with ``jerk`` and ``snap``: the model plant has a
+        current-loop lag of this time constant [s] besides its mode (the output
+        dynamics split by :func:`~.closed_loop_model.split_dynamics`); 0:
+        estimated by the fit (one more parameter); None: no lag, the jerk and
+        snap gains are the mode alone.
 
     """
 
@@ -85,6 +92,7 @@ class ModelSpec:
     knots: int = 4
     ripple_period: float = 0.0
     inverse: str = 'bases'
+    current_lag: object = None
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
@@ -111,6 +119,16 @@ class ModelSpec:
             if self.nonlinearity not in SIMULATED_NONLINEARITIES:
                 raise ValueError(f'model {self.name}: a simulated inverse needs nonlinearity '
                                  f'{", ".join(SIMULATED_NONLINEARITIES)}')
+        if self.current_lag is not None:
+            lag = self.current_lag
+            if isinstance(lag, bool) or not isinstance(lag, (int, float)) or \
+                    not (math.isfinite(lag) and lag >= 0.0):
+                raise ValueError(f'model {self.name}: current_lag = {lag!r} must be None or '
+                                 'finite and >= 0')
+            if not (self.simulated and 'jerk' in self.bases and 'snap' in self.bases):
+                raise ValueError(f'model {self.name}: a current_lag needs a simulated inverse '
+                                 'with jerk and snap')
+            object.__setattr__(self, 'current_lag', float(lag))
 
     @property
     def simulated(self):
@@ -127,7 +145,8 @@ class ModelSpec:
         """Count the fitted parameters (theta plus those of h)."""
         extra = {'identity': 0, 'atanh': 1, 'algebraic': 1, 'monotone': self.knots}
         estimated = int(self.ripple and self.ripple_period == 0.0) + \
-            int('coulomb' in self.bases and self.coulomb_velocity == 0.0)
+            int('coulomb' in self.bases and self.coulomb_velocity == 0.0) + \
+            int(self.current_lag == 0.0)
         return len(self.bases) + extra[self.nonlinearity] + estimated
 
     def as_dict(self):
@@ -141,6 +160,8 @@ class ModelSpec:
             out['ripple_period'] = float(self.ripple_period)
         if self.simulated:
             out['inverse'] = self.inverse
+        if self.current_lag is not None:
+            out['current_lag'] = self.current_lag
         return out
 
 
@@ -173,7 +194,7 @@ CANDIDATES = {
     'inverse_ripple': ModelSpec('inverse_ripple', _VAC + RIPPLE_BASES, 'atanh',
                                 inverse='simulated', **_EST),
     'inverse_full': ModelSpec('inverse_full', _VAC + ('jerk', 'snap') + RIPPLE_BASES,
-                              'algebraic', inverse='simulated', **_EST),
+                              'algebraic', inverse='simulated', current_lag=0.0, **_EST),
 }
 
 #: The default ``fit.candidates``: the paper's model, the linear one it replaces, one model
@@ -227,6 +248,61 @@ def parse_candidate(text):
     inverse = inverse.strip() or 'bases'
     extra = {'coulomb_velocity': 0.0} if inverse == 'simulated' else {}
     return ModelSpec(name.strip() or body, bases, nonlin.strip(), inverse=inverse, **extra)
+
+
+#: Least ripple period a model may be given [m] (the least ``feedforward.ripple_period``).
+LEAST_RIPPLE_PERIOD = 1e-6
+
+
+def check_ripple_period(period):
+    """
+    Validate a given ripple period (``fit.ripple_period``).
+
+    Parameters
+    ----------
+    period : float
+        The period [m]; 0: estimated from the trials.
+
+    Raises
+    ------
+    ValueError
+        Unless 0 or finite and at least :data:`LEAST_RIPPLE_PERIOD`.
+
+    """
+    if not (math.isfinite(period) and (period == 0.0 or period >= LEAST_RIPPLE_PERIOD)):
+        raise ValueError(f'a ripple period must be 0 (estimated from the trials) or at least '
+                         f'{LEAST_RIPPLE_PERIOD:g} m, got {period!r}')
+
+
+def with_ripple_period(specs, period):
+    """
+    Give the ripple models that estimate their period a known one.
+
+    A linear motor's force ripple repeats with its magnet pole pitch, a number of
+    its data sheet. A training task that travels less than a period leaves the
+    period poorly determined (the rows' estimate of a 20 mm period from 10 mm of
+    travel is 1 % off, which a task reaching 16 mm pays with 2.7 x its error);
+    given, only the amplitude and phase are fitted, linearly in theta.
+
+    Parameters
+    ----------
+    specs : sequence of ModelSpec or str
+        The candidates (:func:`parse_candidate` strings accepted).
+    period : float
+        The period [m]; 0 leaves every spec as it is.
+
+    Returns
+    -------
+    list of ModelSpec
+        The specs, those with ripple bases and ``ripple_period`` 0 given ``period``.
+
+    """
+    check_ripple_period(period)
+    specs = [parse_candidate(c) if isinstance(c, str) else c for c in specs]
+    if period == 0.0:
+        return specs
+    return [replace(s, ripple_period=float(period)) if s.ripple and s.ripple_period == 0.0
+            else s for s in specs]
 
 
 def model_feedforward(r, sample_time, bases, theta, nonlinearity, params=None,
@@ -318,6 +394,9 @@ class ModelFit:
         the data when the spec's is 0.
     coulomb_velocity : float
         Smoothing velocity of the ``coulomb`` basis [m/s], likewise.
+    current_lag : float
+        The model plant's current-loop lag besides its mode [s] (a spec with a
+        ``current_lag``: the given or the estimated one); 0: none.
 
     """
 
@@ -334,6 +413,7 @@ class ModelFit:
     preview_samples: int = 0
     ripple_period: float = RIPPLE_PERIOD
     coulomb_velocity: float = COULOMB_VELOCITY
+    current_lag: float = 0.0
 
     @property
     def n_parameters(self):
@@ -363,6 +443,8 @@ class ModelFit:
             out['fitted_ripple_period'] = float(self.ripple_period)
         if 'coulomb' in self.spec.bases:
             out['fitted_coulomb_velocity'] = float(self.coulomb_velocity)
+        if self.spec.current_lag is not None:
+            out['fitted_current_lag'] = float(self.current_lag)
         if self.cv:
             out['cv'] = self.cv
         return out
@@ -373,7 +455,7 @@ class ModelFit:
         spec = ModelSpec(name, tuple(data['bases']), data['nonlinearity'],
                          float(data.get('coulomb_velocity', COULOMB_VELOCITY)),
                          int(data.get('knots', 4)), float(data.get('ripple_period', 0.0)),
-                         str(data.get('inverse', 'bases')))
+                         str(data.get('inverse', 'bases')), data.get('current_lag'))
         params = dict(data['parameters'])
         theta = np.asarray(params.pop('theta'), dtype=float)
         if theta.shape != (len(spec.bases),):
@@ -386,6 +468,7 @@ class ModelFit:
                    seconds=float(data.get('seconds', 0.0)), cv=dict(data.get('cv', {})),
                    preview_samples=int(data.get('preview_samples', 0)),
                    ripple_period=float(data.get('fitted_ripple_period', RIPPLE_PERIOD)),
+                   current_lag=float(data.get('fitted_current_lag', 0.0)),
                    coulomb_velocity=float(data.get('fitted_coulomb_velocity',
                                                    spec.coulomb_velocity or COULOMB_VELOCITY)))
 
@@ -675,7 +758,7 @@ def _fit_monotone(prob, spec, f_target, r, weights, theta_lin, best, grid_points
 #: Largest trust-region evaluations of the output-error fit (each a closed-loop trial).
 SIMULATED_EVALUATIONS = 20
 
-#: The output-error fit keeps v_s within this factor of the start's (the rows' estimate).
+#: The output-error fit keeps v_s above the start's (the rows' estimate) over this factor.
 VS_FACTOR = 3.0
 
 #: Highest flexible mode of a simulated inverse with ``snap``, as a fraction of Nyquist.
@@ -686,6 +769,19 @@ RIPPLE_LIMIT = 0.5
 
 #: The output-error fit keeps the ripple period within this factor of the rows' estimate.
 PERIOD_FACTOR = 1.2
+
+#: Largest share ``tau / c1`` of the first-order output dynamics a fitted current-loop lag
+#: takes (the rest is the mode's damping ``2 zeta / w``, kept > 0).
+LAG_LIMIT = 0.98
+
+#: A fitted lag below this many samples is taken as none (its bandwidth would cost the
+#: model plant's ripple integration sub-steps, ``plant_parameters.SUBSTEP_BANDWIDTH``, and
+#: it acts within 5 % of a sample).
+LEAST_LAG_SAMPLES = 0.05
+
+#: Shares ``tau / c1`` the fit of a lag is started from: the best of them (one closed-loop
+#: simulation each) starts the trust region (the misfit has a local minimum at no lag).
+LAG_GRID = (0.0, 0.25, 0.5, 0.7, 0.85, 0.95)
 
 #: Scaled residual per sample of a model plant outside what the core plant integrates
 #: (the scaled residuals of a fit are those of ``SP_hat f_NOILC`` normalised to rms 1).
@@ -703,11 +799,12 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
                          f'{closed_loop.reference.size} samples, the data {r.size}')
     estimate_vs = 'coulomb' in spec.bases and spec.coulomb_velocity == 0.0
     estimate_period = spec.ripple and spec.ripple_period == 0.0
+    estimate_lag = spec.current_lag == 0.0
     origin = 'the given fit' if start is not None else 'the fit of the same bases as rows'
     if start is None:
         # The same bases as rows of the reference: theta, phi and v_s to start from.
-        start = fit_model(sp, f_target, r, replace(spec, inverse='bases'), weights,
-                          grid_points, phi_range, margin)
+        start = fit_model(sp, f_target, r, replace(spec, inverse='bases', current_lag=None),
+                          weights, grid_points, phi_range, margin)
     theta0 = np.array(start.theta, dtype=float)
     phi0 = start.nonlinearity.parameters().get('phi') if spec.nonlinearity != 'identity' \
         else None
@@ -718,9 +815,11 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
     vs0 = start.coulomb_velocity if 'coulomb' in spec.bases else COULOMB_VELOCITY
     vs_lo, vs_hi = SHAPE_RANGES['coulomb_velocity']
     vs0 = min(max(vs0, vs_lo), vs_hi)
-    # Within a factor of VS_FACTOR of the rows' estimate: a smaller v_s costs sub-steps
-    # (the model plant integrates F_c / (m v_s)), and the rows find v_s to about 20 %.
-    vs_lo, vs_hi = max(vs_lo, vs0 / VS_FACTOR), min(vs_hi, vs0 * VS_FACTOR)
+    # Down to a factor of VS_FACTOR below the rows' estimate: a smaller v_s costs sub-steps
+    # (the model plant integrates F_c / (m v_s)), and the rows find v_s to about 20 % on
+    # friction alone. Up to the range's end: a larger one costs nothing, and with a lag,
+    # a mode and a ripple besides the friction the rows found 0.25 mm/s for 1 mm/s.
+    vs_lo = max(vs_lo, vs0 / VS_FACTOR)
     index = {b: i for i, b in enumerate(spec.bases)}
     theta0[index['acceleration']] = max(theta0[index['acceleration']], 1e-9)
     lower = np.full(theta0.size, -np.inf)
@@ -749,6 +848,10 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
         p0.append([math.log(period0)])
         lo.append([math.log(period0 / PERIOD_FACTOR)])
         hi.append([math.log(period0 * PERIOD_FACTOR)])
+    if estimate_lag:
+        p0.append([0.0])  # replaced by the best of LAG_GRID below
+        lo.append([0.0])
+        hi.append([LAG_LIMIT])
     if with_phi:
         phi_lo, phi_hi = phi_range[0] * peak, phi_range[1] * peak
         phi0 = min(max(phi0, phi_lo * 1.001), phi_hi)
@@ -764,28 +867,48 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
     scale = 1.0 / max(math.sqrt(energy / max(int(select.sum()), 1)), 1e-300)
 
     i_period = nb + int(estimate_vs)
+    i_lag = i_period + int(estimate_period)
 
     def split(p):
         vs = math.exp(p[nb]) if estimate_vs else (spec.coulomb_velocity or vs0)
         period = math.exp(p[i_period]) if estimate_period else period0
         phi = math.exp(p[-1]) if with_phi else None
-        return p[:nb], vs, phi, period
+        lag = spec.current_lag or 0.0
+        if estimate_lag:  # a share of c1 = theta_jerk / theta_acceleration
+            lag = float(p[i_lag]) * theta_jerk(p[:nb]) / p[index['acceleration']]
+            lag = lag if lag >= LEAST_LAG_SAMPLES * sp.sample_time else 0.0
+        return p[:nb], vs, phi, period, lag
+
+    def theta_jerk(theta):
+        return max(float(theta[index['jerk']]), 0.0)
 
     def fun(p):
-        theta, vs, phi, period = split(p)
+        theta, vs, phi, period, lag = split(p)
         try:
             e = closed_loop.misfit(f_target, theta, spec.bases, vs, phi,
-                                   spec.nonlinearity, period)[select]
+                                   spec.nonlinearity, period, lag)[select]
         except ValueError:
             # A model plant the core cannot integrate (e.g. friction too stiff for its
-            # sub-steps): a cost far above any trial's, so the trust region steps back.
+            # sub-steps) or that has no such lag: a cost far above any trial's, so the
+            # trust region steps back.
             return np.full(int(select.sum()), OUTSIDE_PENALTY)
         return e * scale if wsel is None else e * wsel * scale
 
-    sol = least_squares(fun, np.clip(p0, lo, hi), bounds=(lo, hi), method='trf',
-                        x_scale=np.maximum(np.abs(p0), 1e-6) * 1e-2, diff_step=1e-7,
+    p0 = np.clip(p0, lo, hi)
+    if estimate_lag:
+        costs = []
+        for share in LAG_GRID:
+            p0[i_lag] = share
+            res = fun(p0)
+            costs.append(float(res @ res))
+        p0[i_lag] = LAG_GRID[int(np.argmin(costs))]
+    x_scale = np.maximum(np.abs(p0), 1e-6) * 1e-2
+    if estimate_lag:
+        x_scale[i_lag] = 1e-2  # a share, of order 1
+    sol = least_squares(fun, p0, bounds=(lo, hi), method='trf', x_scale=x_scale,
+                        diff_step=1e-7,
                         xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=SIMULATED_EVALUATIONS)
-    theta, vs, phi, period = split(sol.x)
+    theta, vs, phi, period, lag = split(sol.x)
     cost_scaled = float(sol.fun @ sol.fun)
     dof = max(int(select.sum()) - sol.x.size, 1)
     std = {}
@@ -797,6 +920,9 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
             std['coulomb_velocity'] = float(vs * sd[nb])
         if estimate_period:
             std['ripple_period'] = float(period * sd[i_period])
+        if estimate_lag:  # with c1 as fitted
+            std['current_lag'] = float(theta_jerk(theta) / theta[index['acceleration']]
+                                       * sd[i_lag])
         if with_phi:
             std['phi'] = float(phi * sd[-1])
     except np.linalg.LinAlgError:
@@ -808,7 +934,7 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
     return ModelFit(spec=spec, theta=np.asarray(theta, dtype=float), nonlinearity=h,
                     cost=cost, relative_cost=cost / max(energy, 1e-300),
                     std=std, clipped=int(clipped), coulomb_velocity=float(vs),
-                    ripple_period=float(period),
+                    ripple_period=float(period), current_lag=float(lag),
                     grid={'evaluations': int(sol.nfev), 'start': origin})
 
 
@@ -846,6 +972,7 @@ def predicted_error(fit, sp, f_target, r, closed_loop=None, margin=DOMAIN_MARGIN
                              'closed-loop model')
         phi = fit.nonlinearity.parameters().get('phi')
         return closed_loop.misfit(f_target, fit.theta, fit.spec.bases, fit.coulomb_velocity,
-                                  phi, fit.spec.nonlinearity, fit.ripple_period)
+                                  phi, fit.spec.nonlinearity, fit.ripple_period,
+                                  fit.current_lag)
     f, _ = fit.feedforward(r, sp.sample_time, margin)
     return sp.apply(np.asarray(f_target, dtype=float) - f)

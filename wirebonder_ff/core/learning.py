@@ -29,7 +29,7 @@ from .bases import DEFAULT_BASES
 from .config import nominal_model_from
 from .correction import bad_fraction, corrected_error
 from .feedforward import FeedforwardSpec
-from .feedforward_models import DEFAULT_CANDIDATES
+from .feedforward_models import check_ripple_period, DEFAULT_CANDIDATES
 from .friction import estimate_cutoff, estimate_friction, FrictionNoilc
 from .identify_run import (identification_from_state, identification_state,
                            identify_settings as _identify_settings)
@@ -51,6 +51,7 @@ _PARAMETERS = {'wf_relative': 'ilc.wf_relative', 'we': 'ilc.we',
                'grid_points': 'fit.grid_points', 'ilc_bf_w_relative': 'ilc_bf.w_relative',
                'max_bad_fraction': 'ilc.max_bad_fraction',
                'divergence_factor': 'ilc.divergence_factor', 'candidates': 'fit.candidates',
+               'ripple_period': 'fit.ripple_period',
                'initial': 'ilc.initial',
                'robust_filter': 'ilc.robust_filter', 'robust_margin': 'ilc.robust_margin',
                'robust_k_std': 'ilc.robust_k_std', 'friction_model': 'ilc.friction_model',
@@ -127,6 +128,10 @@ class FeedforwardLearner(MachineSteps, FitSteps):
     candidates : sequence of str or ModelSpec, optional
         The feedforward models :meth:`fit` fits and chooses from (``fit.candidates``);
         default :data:`~wirebonder_ff.core.feedforward_models.DEFAULT_CANDIDATES`.
+    ripple_period : float
+        The force ripple's period the ripple candidates use (``fit.ripple_period``,
+        e.g. the magnet pole pitch) [m]; 0: each estimates it from the trials
+        (:func:`~wirebonder_ff.core.feedforward_models.with_ripple_period`).
     initial : str
         ``nominal``: a fresh NOILC run starts from the model's rigid-body
         feedforward ``F(theta_nom) r``, ``theta_nom = (d/Kf, m/Kf)``; ``zero``:
@@ -151,10 +156,13 @@ class FeedforwardLearner(MachineSteps, FitSteps):
 
     def __init__(self, nominal_model, *, wf_relative=1e-6, we=1.0, grid_points=24,
                  ilc_bf_w_relative=1e-8, max_bad_fraction=0.01, divergence_factor=2.0,
-                 max_rollbacks=3, candidates=None, initial='nominal', robust_filter=True,
-                 robust_margin=0.1, robust_k_std=3.0, identify_settings=None,
-                 friction_model=True, noise_gain=True, saturation_model=True):
+                 max_rollbacks=3, candidates=None, ripple_period=0.0, initial='nominal',
+                 robust_filter=True, robust_margin=0.1, robust_k_std=3.0,
+                 identify_settings=None, friction_model=True, noise_gain=True,
+                 saturation_model=True):
         self.candidates = tuple(DEFAULT_CANDIDATES if candidates is None else candidates)
+        check_ripple_period(ripple_period)
+        self.ripple_period = float(ripple_period)
         if not isinstance(nominal_model, NominalModel):
             nominal_model = NominalModel.from_plant_parameters(nominal_model)
         if initial not in ('nominal', 'zero'):

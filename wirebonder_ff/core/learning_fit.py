@@ -21,6 +21,7 @@ from .bases import DEFAULT_BASES
 from .closed_loop_model import ClosedLoopModel
 from .correction import corrected_error
 from .feedforward import FeedforwardSpec, preview
+from .feedforward_models import with_ripple_period
 from .ilc_bf import run_ilc_bf
 from .learning_machine import LearningError
 from .model_choice import choose_model
@@ -80,7 +81,8 @@ class FitSteps:
             why = '' if converged else (
                 f'NOILC not converged: best rms {noise:.3g} m > {SIMULATED_CONVERGENCE:g} x '
                 f'its noise estimate {self.noise_rms:.3g} m')
-            self.models = choose_model(sp, self.feedforward, r, self.candidates,
+            candidates = with_ripple_period(self.candidates, self.ripple_period)
+            self.models = choose_model(sp, self.feedforward, r, candidates,
                                        noise_rms=noise, closed_loop=loop,
                                        simulated_reason=why)
         except ValueError as err:  # e.g. a one-move task: nothing to cross-validate on

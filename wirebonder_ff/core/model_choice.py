@@ -266,9 +266,12 @@ def choose_model(sp, f_target, r, candidates=DEFAULT_CANDIDATES, folds=None,
                     progress(spec.name, fit)
                 continue
         # The folds refit theta and h with the basis scales estimated on all the data
-        # (the Coulomb smoothing, the ripple period): one search per model, not per fold.
+        # (the Coulomb smoothing, the ripple period, the lag): one search per model, not
+        # per fold.
         fixed = replace(spec, coulomb_velocity=fit.coulomb_velocity,
-                        ripple_period=fit.ripple_period)
+                        ripple_period=fit.ripple_period,
+                        current_lag=None if spec.current_lag is None or fit.current_lag == 0.0
+                        else fit.current_lag)
         held = []
         fold_theta = []
         for a, b in folds:

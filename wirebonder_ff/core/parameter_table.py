@@ -16,7 +16,8 @@ import math
 from .bases import BASES, COULOMB_VELOCITY, RIPPLE_PERIOD
 from .feedforward import (FEEDFORWARD_INVERSES, FEEDFORWARD_MODES, FEEDFORWARD_NONLINEARITIES,
                           MAX_PREVIEW)
-from .feedforward_models import DEFAULT_CANDIDATES, parse_candidate
+from .feedforward_models import (check_ripple_period, DEFAULT_CANDIDATES, LEAST_RIPPLE_PERIOD,
+                                 parse_candidate)
 from .saturation import SATURATION_SHAPES
 
 __all__ = ['ParameterSpec', 'PARAMETERS', 'check_value', 'node_defaults']
@@ -43,7 +44,8 @@ class ParameterSpec:
     max_length : int
         Maximum length of a list parameter.
     item_check : callable, optional
-        ``item_check(element)`` raising ValueError for a bad element of a string list.
+        ``item_check(element)`` raising ValueError for a bad element of a string list,
+        or ``item_check(value)`` for a bad double beyond its range check.
 
     """
 
@@ -182,7 +184,7 @@ PARAMETERS = {
            'servo.delay_samples: the identified drive delay model.delay_samples [samples]', 0,
            MAX_PREVIEW),
         _p('feedforward.ripple_period', RIPPLE_PERIOD, 'period of the ripple_sin / ripple_cos '
-           'bases, acceleration x sin / cos(2 pi r / period) [m]', 1e-6, 1e3),
+           'bases, acceleration x sin / cos(2 pi r / period) [m]', LEAST_RIPPLE_PERIOD, 1e3),
         _p('feedforward.inverse', 'bases', 'input x of h: bases (Psi(r) theta) or simulated '
            '(the sample-by-sample inverse of the rigid body with Coulomb friction of the '
            "velocity, acceleration, coulomb gains along r + c1 r' + c2 r'', c1, c2 the "
@@ -272,6 +274,10 @@ PARAMETERS = {
            'of core/feedforward_models.py CANDIDATES or '
            '"[name=]basis+basis:nonlinearity[:simulated]"',
            max_length=32, item_check=parse_candidate),
+        _p('fit.ripple_period', 0.0, 'period of the force ripple the ripple models of '
+           'fit.candidates use, e.g. the magnet pole pitch from the motor data sheet [m]; '
+           '0 = estimated from the trials (one more parameter)', 0.0, 1e3,
+           item_check=check_ripple_period),
         _p('trial_timeout', 60.0, 'time allowed for one trial [s]', 0.1, 3600.0),
         _p('state_dir', '', 'directory of the persisted learned state; empty = '
            '~/.ros/wirebonder_ff/<namespace>/<node name>'),
@@ -361,7 +367,13 @@ def check_value(node, name, value):
         number(value, integer=True)
         return int(value)
     if isinstance(default, float):
-        return number(value)
+        v = number(value)
+        if spec.item_check is not None:
+            try:
+                spec.item_check(v)
+            except ValueError as err:
+                fail(str(err))
+        return v
     if isinstance(default, str):
         if not isinstance(value, str) or (spec.choices and value not in spec.choices):
             fail(f'allowed values are {", ".join(spec.choices)}')
