@@ -15,7 +15,7 @@ import pytest
 
 CHILD = textwrap.dedent("""
     import json, os, threading, types
-    from wirebonder_ff.nodes.executors import _normal_scheduling, realtime_scheduling
+    from wirebonder_ff.nodes.executors import normal_scheduling, realtime_scheduling
 
     warnings = []
     logger = types.SimpleNamespace(warning=warnings.append)
@@ -30,7 +30,7 @@ CHILD = textwrap.dedent("""
 
     def background():
         later['inherited'] = os.sched_getscheduler(0)
-        _normal_scheduling()
+        normal_scheduling()
         later['after'] = os.sched_getscheduler(0)
 
     t = threading.Thread(target=background)

@@ -119,7 +119,9 @@ def feedforward_from(values, signal=()):
                            coulomb_velocity=values['feedforward.coulomb_velocity'],
                            preview_samples=values.get('feedforward.preview_samples', 0),
                            ripple_period=values.get('feedforward.ripple_period', RIPPLE_PERIOD),
-                           inverse=values.get('feedforward.inverse', 'bases'))
+                           inverse=values.get('feedforward.inverse', 'bases'),
+                           current_lag=values.get('feedforward.current_lag', 0.0),
+                           refine_iterations=values.get('feedforward.refine_iterations', 0))
 
 
 def gains_from(values):

@@ -27,8 +27,8 @@ from .simulated_inverse import check_inverse_bases, INVERSES, simulated_inverse
 from .wiener import wiener_feedforward
 
 __all__ = ['FEEDFORWARD_MODES', 'FEEDFORWARD_NONLINEARITIES', 'FEEDFORWARD_INVERSES',
-           'FeedforwardSpec', 'MAX_PREVIEW', 'check_feedforward_fields', 'preview',
-           'compute_feedforward']
+           'FeedforwardSpec', 'MAX_PREVIEW', 'MAX_REFINE_ITERATIONS', 'check_feedforward_fields',
+           'preview', 'compute_feedforward']
 
 FEEDFORWARD_MODES = ('none', 'linear', 'wiener', 'ilc')
 #: Values of ``feedforward.nonlinearity`` (the h of mode ``wiener``).
@@ -38,6 +38,10 @@ FEEDFORWARD_INVERSES = INVERSES
 #: Largest ``feedforward.preview_samples`` [samples].
 MAX_PREVIEW = 100
 
+#: Most NOILC iterations of a simulated inverse on its model plant
+#: (``feedforward.refine_iterations``, :mod:`~wirebonder_ff.core.refined_inverse`).
+MAX_REFINE_ITERATIONS = 50
+
 
 def _floats(values):
     return tuple(float(v) for v in values)
@@ -46,7 +50,8 @@ def _floats(values):
 def check_feedforward_fields(mode='none', theta=(0.0, 0.0), phi=10.0, bases=DEFAULT_BASES,
                              nonlinearity='atanh', knots=(1.0,), log_slopes=(0.0,),
                              coulomb_velocity=COULOMB_VELOCITY, preview_samples=0,
-                             ripple_period=RIPPLE_PERIOD, inverse='bases'):
+                             ripple_period=RIPPLE_PERIOD, inverse='bases', current_lag=0.0,
+                             refine_iterations=0):
     """
     Validate every feedforward field on its own (not their lengths against each other).
 
@@ -93,6 +98,14 @@ def check_feedforward_fields(mode='none', theta=(0.0, 0.0), phi=10.0, bases=DEFA
     if inverse not in FEEDFORWARD_INVERSES:
         raise ValueError(f'feedforward.inverse = {inverse!r} must be one of '
                          f'{", ".join(FEEDFORWARD_INVERSES)}')
+    if isinstance(current_lag, bool) or not isinstance(current_lag, (int, float)) or \
+            not (math.isfinite(current_lag) and current_lag >= 0.0):
+        raise ValueError(f'feedforward.current_lag = {current_lag!r} must be finite and >= 0 '
+                         '[s]')
+    if isinstance(refine_iterations, bool) or int(refine_iterations) != refine_iterations \
+            or not 0 <= refine_iterations <= MAX_REFINE_ITERATIONS:
+        raise ValueError(f'feedforward.refine_iterations = {refine_iterations!r} must be an '
+                         f'integer in 0 .. {MAX_REFINE_ITERATIONS}')
 
 
 @dataclass(frozen=True)
@@ -131,6 +144,15 @@ class FeedforwardSpec:
         of the rigid body with Coulomb friction: bases from velocity,
         acceleration, coulomb with acceleration, ``theta_m > 0``, ``theta_c >= 0``,
         h atanh or algebraic, or mode linear).
+    current_lag : float
+        A ``simulated`` inverse's model plant has a current-loop lag of this
+        time constant besides the mode of its jerk and snap gains [s]; 0: none
+        (:func:`~wirebonder_ff.core.closed_loop_model.split_dynamics`).
+    refine_iterations : int
+        A ``simulated`` inverse is refined by this many NOILC iterations on its
+        model plant in the controller's loop
+        (:func:`~wirebonder_ff.core.refined_inverse.refined_inverse`); 0: the
+        first-order inverse itself.
 
     """
 
@@ -146,14 +168,19 @@ class FeedforwardSpec:
     preview_samples: int = 0
     ripple_period: float = RIPPLE_PERIOD
     inverse: str = 'bases'
+    current_lag: float = 0.0
+    refine_iterations: int = 0
 
     def __post_init__(self):
         """Validate; raise ``ValueError`` naming the bad field."""
         check_feedforward_fields(self.mode, self.theta, self.phi, self.bases,
                                  self.nonlinearity, self.knots, self.log_slopes,
                                  self.coulomb_velocity, self.preview_samples,
-                                 self.ripple_period, self.inverse)
+                                 self.ripple_period, self.inverse, self.current_lag,
+                                 self.refine_iterations)
         object.__setattr__(self, 'preview_samples', int(self.preview_samples))
+        object.__setattr__(self, 'refine_iterations', int(self.refine_iterations))
+        object.__setattr__(self, 'current_lag', float(self.current_lag))
         for name in ('theta', 'knots', 'log_slopes'):
             object.__setattr__(self, name, _floats(getattr(self, name)))
         object.__setattr__(self, 'bases', validate_bases(self.bases))
@@ -170,6 +197,9 @@ class FeedforwardSpec:
             if self.mode == 'wiener' and self.nonlinearity == 'monotone':
                 raise ValueError('feedforward.inverse simulated needs feedforward.nonlinearity '
                                  'atanh or algebraic (or mode linear), not monotone')
+            if self.current_lag > 0.0 and not ('jerk' in self.bases and 'snap' in self.bases):
+                raise ValueError('feedforward.current_lag > 0 needs jerk and snap in '
+                                 'feedforward.bases (the lag is split off their dynamics)')
 
     def h(self):
         """Return the :class:`~wirebonder_ff.core.nonlinearity.Nonlinearity` of ``wiener``."""
@@ -212,7 +242,7 @@ def preview(r, delay_samples):
     return out
 
 
-def compute_feedforward(spec, r, sample_time, delay_samples=0):
+def compute_feedforward(spec, r, sample_time, delay_samples=0, gains=None, u_max=math.inf):
     """
     Compute the feedforward signal of a trial.
 
@@ -228,6 +258,11 @@ def compute_feedforward(spec, r, sample_time, delay_samples=0):
         The loop delay d: ``linear`` and ``wiener`` act on :func:`preview`
         ``(r, d + spec.preview_samples)``; a learned ``ilc`` signal is taken
         as it is (NOILC learns it through a model that includes the delay).
+    gains : wirebonder_ff.core.feedback.PidGains, optional
+        The feedback gains of the loop the trial runs in: needed by a
+        ``simulated`` inverse with ``refine_iterations`` > 0 (its model loop).
+    u_max : float
+        The loop's current limit [A] (the model loop's, likewise).
 
     Returns
     -------
@@ -248,10 +283,20 @@ def compute_feedforward(spec, r, sample_time, delay_samples=0):
             raise ValueError('feedforward.signal must be finite')
         return f.copy(), 0
     ahead = preview(r, delay_samples + spec.preview_samples)
-    if spec.inverse == 'simulated':
+    if spec.inverse == 'simulated':  # refined on its model loop when refine_iterations > 0
         x = simulated_inverse(ahead, sample_time, spec.theta, spec.bases, spec.coulomb_velocity,
                               spec.ripple_period)
-        return (x, 0) if spec.mode == 'linear' else spec.h()(x)
+        f, clipped = (x, 0) if spec.mode == 'linear' else spec.h()(x)
+        if spec.refine_iterations == 0:
+            return f, clipped
+        if gains is None:
+            raise ValueError('feedforward.refine_iterations > 0 needs the feedback gains of '
+                             'the loop (the model loop of the refinement)')
+        # Imported here: the model loop (closed_loop_model) runs trials (trials), which
+        # import this module.
+        from .refined_inverse import refine_feedforward
+        return refine_feedforward(spec, f, r, sample_time, gains, delay_samples, u_max)[0], \
+            clipped
     basis = feedforward_basis(ahead, sample_time, spec.bases, spec.coulomb_velocity,
                               spec.ripple_period)
     if spec.mode == 'linear':

@@ -12,6 +12,7 @@ atomic set, :func:`restore_models` rebuilds a
 from .feedforward import FeedforwardSpec
 from .feedforward_models import ModelFit
 from .model_choice import ModelChoice
+from .refined_inverse import REFINE_ITERATIONS, refines
 
 __all__ = ['model_spec', 'controller_parameters', 'restore_models']
 
@@ -39,6 +40,10 @@ def model_spec(fit, theta=None):
               'coulomb_velocity': fit.coulomb_velocity,
               'preview_samples': int(fit.preview_samples),
               'ripple_period': fit.ripple_period, 'inverse': fit.spec.inverse}
+    if fit.spec.simulated:
+        common['current_lag'] = fit.current_lag
+        if refines(fit.spec.bases, fit.current_lag):
+            common['refine_iterations'] = REFINE_ITERATIONS
     params = fit.nonlinearity.parameters()
     name = fit.nonlinearity.name
     if name == 'identity' or (name in ('atanh', 'algebraic') and params['phi'] is None):
@@ -72,7 +77,9 @@ def controller_parameters(spec):
             'feedforward.coulomb_velocity': float(spec.coulomb_velocity),
             'feedforward.preview_samples': int(spec.preview_samples),
             'feedforward.ripple_period': float(spec.ripple_period),
-            'feedforward.inverse': spec.inverse}
+            'feedforward.inverse': spec.inverse,
+            'feedforward.current_lag': float(spec.current_lag),
+            'feedforward.refine_iterations': int(spec.refine_iterations)}
 
 
 def restore_models(data):

@@ -15,7 +15,7 @@ import math
 
 from .bases import BASES, COULOMB_VELOCITY, RIPPLE_PERIOD
 from .feedforward import (FEEDFORWARD_INVERSES, FEEDFORWARD_MODES, FEEDFORWARD_NONLINEARITIES,
-                          MAX_PREVIEW)
+                          MAX_PREVIEW, MAX_REFINE_ITERATIONS)
 from .feedforward_models import (check_ripple_period, DEFAULT_CANDIDATES, LEAST_RIPPLE_PERIOD,
                                  parse_candidate)
 from .saturation import SATURATION_SHAPES
@@ -185,6 +185,11 @@ PARAMETERS = {
            MAX_PREVIEW),
         _p('feedforward.ripple_period', RIPPLE_PERIOD, 'period of the ripple_sin / ripple_cos '
            'bases, acceleration x sin / cos(2 pi r / period) [m]', LEAST_RIPPLE_PERIOD, 1e3),
+        _p('feedforward.current_lag', 0.0, 'a simulated inverse: current-loop lag of its '
+           'model plant besides the mode of its jerk and snap gains [s]; 0 = none', 0.0, 1.0),
+        _p('feedforward.refine_iterations', 0, 'a simulated inverse: NOILC iterations on its '
+           'model plant in this loop that refine it, computed at start_trial off the servo '
+           'thread; 0 = the first-order inverse', 0, MAX_REFINE_ITERATIONS),
         _p('feedforward.inverse', 'bases', 'input x of h: bases (Psi(r) theta) or simulated '
            '(the sample-by-sample inverse of the rigid body with Coulomb friction of the '
            "velocity, acceleration, coulomb gains along r + c1 r' + c2 r'', c1, c2 the "

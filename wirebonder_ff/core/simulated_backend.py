@@ -36,7 +36,7 @@ class SimulationBackend:
         self.delay_samples = config['controller']['servo.delay_samples']
         controller = servo_from(config['controller'], self.sample_time)
         self.loop = ClosedLoop(HammersteinPlant(config.plant), controller, self.sample_time,
-                               self.delay_samples)
+                               self.delay_samples, self.gains)
         self.set_task(config.task)
 
     def set_task(self, task):

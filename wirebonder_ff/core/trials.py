@@ -146,12 +146,16 @@ class ClosedLoop:
         Ts [s].
     delay_samples : int
         The loop delay d [samples] (``servo.delay_samples``), >= 0.
+    gains : wirebonder_ff.core.feedback.PidGains, optional
+        The controller's feedback gains, for a feedforward refined on its model
+        loop (``FeedforwardSpec.refine_iterations``).
 
     """
 
-    def __init__(self, plant, controller, sample_time, delay_samples=0):
+    def __init__(self, plant, controller, sample_time, delay_samples=0, gains=None):
         self.plant = plant
         self.controller = controller
+        self.gains = gains
         self.sample_time = float(sample_time)
         self.delay = CommandDelay(delay_samples)
         self.trials = 0
@@ -173,7 +177,8 @@ class ClosedLoop:
             The trial.
 
         """
-        f, clipped = compute_feedforward(spec, r, self.sample_time, self.delay.delay_samples)
+        f, clipped = compute_feedforward(spec, r, self.sample_time, self.delay.delay_samples,
+                                         self.gains, self.controller.u_max)
         self.trials += 1
         rec = run_trial(self.plant, self.controller, r, f,
                         {'trial_id': self.trials, 'feedforward': spec.mode}, self.delay)

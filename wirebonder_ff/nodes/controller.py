@@ -14,7 +14,13 @@ ends (std_msgs/Float64MultiArray, rows r, y, e, f, u [m, m, m, A, A];
 ``layout.dim[0].label`` is a JSON object with the trial metadata; a sixth row
 u_applied [A]: the current the plant reported applying in place of u). Parameter
 changes are validated when set and take effect at the next trial boundary,
-never in the middle of a trial. ``reference``, ``tracking_error`` and
+never in the middle of a trial. A simulated-inverse feedforward with
+``feedforward.refine_iterations`` > 0 is refined on its model loop
+(:mod:`wirebonder_ff.core.refined_inverse`, 0.2-2 s) in a worker thread on the
+normal scheduler: ``start_trial`` answers at once (``preparing: true``) and the
+trial begins at the first sample after the refinement is done (lockstep: simulated
+time waits; realtime: the loop regulates meanwhile), so the servo path never
+waits for it. ``reference``, ``tracking_error`` and
 ``feedforward`` (std_msgs/Float64) carry the trial samples live while
 ``monitoring.publish`` is true.
 
@@ -28,6 +34,8 @@ then in effect, as after an excitation trial, gives it back its first tag), and 
 trial whose task id differs from the tag is refused.
 """
 
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 import hashlib
 import math
 import time
@@ -40,7 +48,7 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64, Float64MultiArray
 from std_srvs.srv import Trigger
 
-from .executors import realtime_scheduling, run_node, take
+from .executors import normal_scheduling, realtime_scheduling, run_node, take
 from .messages import (publish_status, record_message, record_qos, servo_qos,
                        stamp_to_ns, yaml_reply)
 from .parameters import check_overrides, declare_from_table, ParameterGuard
@@ -49,6 +57,7 @@ from ..core.config import feedforward_from, gains_from, servo_from, task_from
 from ..core.feedforward import check_feedforward_fields, compute_feedforward
 from ..core.loop_statistics import LoopStatistics
 from ..core.reference import task_reference
+from ..core.refined_inverse import refine_feedforward
 from ..core.servo_sources import discontinuous, SourceGuard
 from ..processes import CONTROLLER
 
@@ -68,7 +77,9 @@ def _check_feedforward(values):
                              values['feedforward.nonlinearity'], values['feedforward.knots'],
                              values['feedforward.log_slopes'],
                              values['feedforward.coulomb_velocity'],
-                             inverse=values['feedforward.inverse'])
+                             inverse=values['feedforward.inverse'],
+                             current_lag=values['feedforward.current_lag'],
+                             refine_iterations=values['feedforward.refine_iterations'])
 
 
 def _check(values):
@@ -104,7 +115,13 @@ def _task(values, sample_time):
     return reference_task_id(r), r
 
 
-def trial_inputs(values, sample_time, signal_task=_ANY_TASK):
+def refined_later(spec):
+    """Tell whether a trial's feedforward is refined off the servo thread (see above)."""
+    return spec.inverse == 'simulated' and spec.refine_iterations > 0 and \
+        spec.mode in ('linear', 'wiener')
+
+
+def trial_inputs(values, sample_time, signal_task=_ANY_TASK, refine=True):
     """
     Build the reference and feedforward of a trial from the controller parameters.
 
@@ -117,6 +134,9 @@ def trial_inputs(values, sample_time, signal_task=_ANY_TASK):
     signal_task : str or None, optional
         Task id ``feedforward.signal`` was set for (None: unknown); mode ``ilc``
         is refused on any other task. Default: not checked.
+    refine : bool
+        False: a feedforward :func:`refined_later` is returned unrefined (its
+        first-order inverse; the controller refines it in its worker).
 
     Returns
     -------
@@ -139,7 +159,10 @@ def trial_inputs(values, sample_time, signal_task=_ANY_TASK):
             raise ValueError(f'feedforward.signal was set for task {signal_task} but the task '
                              f'is {task_id}: a learned signal runs only on its own task '
                              '(set feedforward.signal again)')
-    f, clipped = compute_feedforward(spec, r, sample_time, values['servo.delay_samples'])
+    if not refine and refined_later(spec):
+        spec = replace(spec, refine_iterations=0)
+    f, clipped = compute_feedforward(spec, r, sample_time, values['servo.delay_samples'],
+                                     gains_from(values), values['u_max'])
     return task_id, r, f, clipped
 
 
@@ -203,6 +226,13 @@ class ControllerNode(Node):
         self.create_timer(0.25, self._watchdog, callback_group=group)
         self._record_gc = self.create_guard_condition(
             self._publish_records, callback_group=MutuallyExclusiveCallbackGroup())
+        # The refinement of a trial's feedforward (refined_later): a worker thread on the
+        # normal scheduler; its end begins the trial in the servo group.
+        self._worker = ThreadPoolExecutor(1, thread_name_prefix='feedforward',
+                                          initializer=normal_scheduling)
+        self._preparing = None  # (future, r, f0, meta) of the trial being prepared
+        self._prepared_gc = self.create_guard_condition(self._begin_prepared,
+                                                        callback_group=group)
         self.create_timer(self.values['diagnostics_period'], self._publish_diagnostics,
                           callback_group=MutuallyExclusiveCallbackGroup())
         self._command = JointState()
@@ -272,8 +302,9 @@ class ControllerNode(Node):
 
     # -- services ----------------------------------------------------------------------
     def _start_trial(self, request, response):
-        if self.servo.active:
-            return yaml_reply(response, False, error='a trial is running',
+        if self.servo.active or self._preparing is not None:
+            return yaml_reply(response, False, error='a trial is running' if self.servo.active
+                              else 'a trial is being prepared (its feedforward refined)',
                               trial_id=self.trial_id)
         self._check_sources()
         if self.source_fault:
@@ -281,12 +312,10 @@ class ControllerNode(Node):
         values = dict(self.values)  # the snapshot this trial runs with
         try:
             task_id, r, f, clipped = trial_inputs(values, self.sample_time,
-                                                  self.signal_task)
+                                                  self.signal_task, refine=False)
+            spec = _feedforward_spec(values)
         except ValueError as err:
             return yaml_reply(response, False, error=str(err))
-        if self._config_dirty:
-            self.servo = self._build_servo()
-            self._config_dirty = False
         self.trial_id += 1
         self.clipped_total += clipped
         meta = {'trial_id': self.trial_id, 'task_id': task_id,
@@ -300,15 +329,51 @@ class ControllerNode(Node):
             meta['inverse'] = values['feedforward.inverse']
         if values['task.kind'] == 'reference':
             meta['excitation'] = True
+        preparing = refined_later(spec)
+        if preparing:
+            future = self._worker.submit(
+                refine_feedforward, spec, f, r, self.sample_time, gains_from(values),
+                values['servo.delay_samples'], values['u_max'])
+            self._preparing = (future, r, f, meta)
+            future.add_done_callback(lambda _: self._prepared_gc.trigger())
+        else:
+            self._begin(r, f, meta)
+        return yaml_reply(response, True, trial_id=self.trial_id, task_id=task_id,
+                          samples=int(r.size), duration_s=float(r.size * self.sample_time),
+                          feedforward=values['feedforward.mode'], clipped=clipped,
+                          preparing=preparing)
+
+    def _begin_prepared(self):
+        """Begin the trial whose feedforward the worker refined (the servo group)."""
+        if self._preparing is None or not self._preparing[0].done():
+            return
+        future, r, f, meta = self._preparing
+        self._preparing = None
+        try:
+            f, refinement = future.result()
+        except (ValueError, np.linalg.LinAlgError) as err:
+            # The model loop refused (e.g. its NOILC closed loop is not stable): the
+            # trial runs the first-order inverse, and its record says why.
+            meta['refine_error'] = str(err)
+            self.get_logger().warning(f'trial {meta["trial_id"]}: the refinement of the '
+                                      f'feedforward failed ({err}); first order used')
+        else:
+            meta['refined'] = {'iterations': len(refinement.model_rms) - 1,
+                               'model_rms': refinement.model_rms[-1],
+                               'stopped': refinement.stopped}
+        self._begin(r, f, meta)
+
+    def _begin(self, r, f, meta):
+        """Begin a trial at the next sample (lockstep: answer the one the plant waits on)."""
+        if self._config_dirty:
+            self.servo = self._build_servo()
+            self._config_dirty = False
         self.servo.begin_trial(r, f, meta)
         self._trial_start = time.monotonic()
         self._trial_first_stamp = None
         if self.pending is not None:  # lockstep: answer the sample the plant waits on
             msg, self.pending = self.pending, None
             self._on_encoder(msg)
-        return yaml_reply(response, True, trial_id=self.trial_id, task_id=task_id,
-                          samples=int(r.size), duration_s=float(r.size * self.sample_time),
-                          feedforward=values['feedforward.mode'], clipped=clipped)
 
     # -- servo path -------------------------------------------------------------------
     def _on_encoder(self, msg, answer=True):

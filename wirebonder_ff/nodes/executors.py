@@ -10,8 +10,8 @@ with :func:`take`), long-running learner calls on a background executor;
 import math
 import time
 
-__all__ = ['realtime_scheduling', 'take', 'take_with_info', 'poll_loop', 'run_nodes',
-           'run_node']
+__all__ = ['realtime_scheduling', 'normal_scheduling', 'take', 'take_with_info',
+           'poll_loop', 'run_nodes', 'run_node']
 
 
 def realtime_scheduling(node, priority):
@@ -50,7 +50,7 @@ def realtime_scheduling(node, priority):
     return f'SCHED_FIFO {priority}'
 
 
-def _normal_scheduling():
+def normal_scheduling():
     """Put the calling thread back on the normal scheduler (a no-op where it is)."""
     import os
     try:
@@ -246,7 +246,7 @@ def _spin_in_background(nodes):
         executor.add_node(node)
 
     def spin():
-        _normal_scheduling()  # learning must not compete with the servo loop
+        normal_scheduling()  # learning must not compete with the servo loop
         executor.spin()
 
     threading.Thread(target=spin, daemon=True, name='background').start()
