@@ -180,6 +180,20 @@ def test_friction_with_a_ripple_finds_no_descent_and_keeps_its_start():
     assert info.model_rms[0] > 1e-8
 
 
+def test_a_model_plant_the_feedback_does_not_stabilise_keeps_the_first_order():
+    # A 3 ms lag (53 Hz) under the 60 Hz PID: the model loop is unstable, there is nothing
+    # to learn on, and the start comes back (and the trial runs it) with the reason.
+    b = backend()
+    model = {'theta': THETA[:3] + (THETA[1] * 3e-3,), 'bases': BASES[:4],
+             'coulomb_velocity': VS, 'phi': PHI, 'nonlinearity': 'atanh',
+             'ripple_period': 0.02, 'current_lag': 0.0}
+    f0 = np.linspace(0.0, 1.0, b.reference.size)
+    f, info = refined_inverse(f0, b.reference, TS, model, b.gains, b.delay_samples,
+                              iterations=4)
+    assert np.array_equal(f, f0) and info.stopped.startswith('no model loop (')
+    assert 'unstable' in info.stopped and len(info.model_rms) == 1
+
+
 def test_the_refinement_is_validated():
     b = backend()
     model = {'theta': THETA, 'bases': BASES, 'coulomb_velocity': VS, 'phi': PHI,

@@ -98,3 +98,11 @@ def test_same_feedforward_to_nine_digits_and_nothing_else():
                                                                  'coulomb'))
     assert not same_feedforward(c, FeedforwardSpec('linear', theta=(0.2, 0.06, 0.1),
                                                    bases=c.bases, coulomb_velocity=0.002))
+    # the inverse, its refinement and its lag count as well
+    lag = ('velocity', 'acceleration', 'coulomb', 'jerk', 'snap')
+    s = FeedforwardSpec('wiener', theta=(0.2, 0.06, 0.1, 5e-6, 6e-9), phi=10.0, bases=lag,
+                        inverse='simulated', current_lag=8e-5, refine_iterations=8)
+    assert same_feedforward(s, FeedforwardSpec(**{**s.__dict__}))
+    for change in ({'inverse': 'bases', 'current_lag': 0.0, 'refine_iterations': 0},
+                   {'refine_iterations': 0}, {'current_lag': 7e-5}):
+        assert not same_feedforward(s, FeedforwardSpec(**{**s.__dict__, **change})), change

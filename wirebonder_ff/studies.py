@@ -121,7 +121,8 @@ def same_feedforward(a, b):
     """
     Tell whether two FeedforwardSpecs give the same feedforward (to 1e-9 relative).
 
-    Same mode, bases, nonlinearity, shape parameters and preview; gains and phi
+    Same mode, bases, nonlinearity, inverse (its refinement, its lag), shape
+    parameters and preview; gains and phi
     equal to 1e-9 relative (a fit stored and restored, or the paper model's fit
     and the Wiener fit, differ in the last digits).
     """
@@ -129,7 +130,8 @@ def same_feedforward(a, b):
         x, y = np.atleast_1d(np.asarray(x, dtype=float)), np.atleast_1d(np.asarray(y, float))
         return x.shape == y.shape and bool(np.allclose(x, y, rtol=1e-9, atol=0.0))
 
-    if (a.mode, a.bases, a.preview_samples) != (b.mode, b.bases, b.preview_samples):
+    if (a.mode, a.bases, a.preview_samples, a.inverse, a.refine_iterations) != \
+            (b.mode, b.bases, b.preview_samples, b.inverse, b.refine_iterations):
         return False
     if a.mode == 'wiener' and a.nonlinearity != b.nonlinearity:
         return False
@@ -140,6 +142,8 @@ def same_feedforward(a, b):
         fields.append('coulomb_velocity')
     if 'ripple_sin' in a.bases or 'ripple_cos' in a.bases:
         fields.append('ripple_period')
+    if a.inverse == 'simulated':
+        fields.append('current_lag')
     return all(close(getattr(a, f), getattr(b, f)) for f in fields)
 
 

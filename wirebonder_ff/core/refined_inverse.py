@@ -80,7 +80,9 @@ class Refinement:
     halvings : int
         Steps halved in all.
     stopped : str
-        Why it ended: ``iterations``, ``tolerance`` or ``no descent``.
+        Why it ended: ``iterations``, ``tolerance``, ``no descent``, or ``no model
+        loop (...)`` when the feedback does not stabilise the model plant (the first
+        order is returned).
 
     """
 
@@ -221,15 +223,22 @@ def refined_inverse(f0, r, sample_time, model, gains, loop_delay, drive_delay=0,
     args = (model['theta'], model['bases'], model['coulomb_velocity'], model['phi'],
             model['nonlinearity'], model['ripple_period'], model['current_lag'])
     out = Refinement()
+    params = loop.plant_parameters(*args)
+    if iterations > 0:
+        nominal = replace(NominalModel.from_plant_parameters(params),
+                          delay_samples=params.delay_samples)
+        try:
+            solver = NoilcSolver(ProcessSensitivity.from_nominal(nominal, gains, loop_delay),
+                                 REFINE_WF_RELATIVE)
+        except ValueError as err:
+            # The feedback does not stabilise the model plant (e.g. a slow fitted lag):
+            # there is no model loop to learn on, and the first order stands.
+            out.stopped = f'no model loop ({err})'
+            iterations = 0
     e, u = loop.run(f, *args)
     out.model_rms.append(_rms(e))
     if iterations == 0:
         return f, out
-    params = loop.plant_parameters(*args)
-    nominal = replace(NominalModel.from_plant_parameters(params),
-                      delay_samples=params.delay_samples)
-    solver = NoilcSolver(ProcessSensitivity.from_nominal(nominal, gains, loop_delay),
-                         REFINE_WF_RELATIVE)
     friction = None
     if params.friction_coulomb > 0.0:
         friction = FrictionEstimate(params.friction_coulomb / params.motor_constant,
