@@ -316,6 +316,9 @@ class ControllerNode(Node):
             spec = _feedforward_spec(values)
         except ValueError as err:
             return yaml_reply(response, False, error=str(err))
+        if self._config_dirty:
+            self.servo = self._build_servo()
+            self._config_dirty = False
         self.trial_id += 1
         self.clipped_total += clipped
         meta = {'trial_id': self.trial_id, 'task_id': task_id,
@@ -365,15 +368,17 @@ class ControllerNode(Node):
 
     def _begin(self, r, f, meta):
         """Begin a trial at the next sample (lockstep: answer the one the plant waits on)."""
-        if self._config_dirty:
-            self.servo = self._build_servo()
-            self._config_dirty = False
         self.servo.begin_trial(r, f, meta)
         self._trial_start = time.monotonic()
         self._trial_first_stamp = None
         if self.pending is not None:  # lockstep: answer the sample the plant waits on
             msg, self.pending = self.pending, None
             self._on_encoder(msg)
+
+    def destroy_node(self):
+        """Drop a refinement in progress, then destroy the node."""
+        self._worker.shutdown(wait=False, cancel_futures=True)
+        return super().destroy_node()
 
     # -- servo path -------------------------------------------------------------------
     def _on_encoder(self, msg, answer=True):
