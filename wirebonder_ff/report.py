@@ -140,14 +140,22 @@ def _key_numbers(results):
     ]
 
 
+def _inverse_note(m):
+    """Return what the bases column says of a simulated inverse ('' for rows)."""
+    if m.get('inverse') != 'simulated':
+        return ''
+    lag = m.get('fitted_current_lag') or 0.0
+    return ' (simulated inverse' + (f', current-loop lag {lag * 1e6:.3g} us' if lag > 0.0
+                                    else '') + ')'
+
+
 def _model_rows(results):
     """Return one row per fitted feedforward model (results.json ``models``)."""
     rows = []
     for name, m in results.get('models', {}).items():
         cv = m.get('cv', {})
         rows.append((name + (' (best)' if name == results.get('best_model') else ''),
-                     '+'.join(m['bases']) + (' (simulated inverse)' if m.get('inverse') ==
-                                             'simulated' else ''),
+                     '+'.join(m['bases']) + _inverse_note(m),
                      m['nonlinearity'], str(m['n_parameters']),
                      f'{m["relative_cost"]:.3e}', _shown(cv.get('relative'), 'ratio'),
                      _shown(m['extrapolation_rms'], 'rms'),
