@@ -21,13 +21,15 @@ from wirebonder_ff.core.closed_loop_model import ClosedLoopModel, split_dynamics
 from wirebonder_ff.core.config import feedforward_from
 from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec, preview
 from wirebonder_ff.core.feedforward_models import CANDIDATES, fit_model, ModelFit, ModelSpec
+from wirebonder_ff.core.ilc_bf import BasisIlc, run_ilc_bf
 from wirebonder_ff.core.model_specs import controller_parameters, model_spec
 from wirebonder_ff.core.parameter_table import node_defaults
 from wirebonder_ff.core.refined_inverse import (refine_feedforward, REFINE_ITERATIONS,
                                                 refined_inverse, refines)
 from wirebonder_ff.core.sensitivity import ProcessSensitivity
 from wirebonder_ff.core.simulated_backend import SimulationBackend
-from wirebonder_ff.core.simulated_inverse import simulated_inverse
+from wirebonder_ff.core.simulated_inverse import (admissible_gains, check_inverse_bases,
+                                                  RIPPLE_CAP, simulated_inverse)
 from wirebonder_ff.plant_variants import config_for, variant
 from wirebonder_ff.studies import single_move
 
@@ -207,8 +209,46 @@ def test_the_refinement_is_validated():
                 'gains': b.gains, 'loop_delay': b.delay_samples, **kwargs}
         with pytest.raises(ValueError, match=match):
             refined_inverse(**args)
-    with pytest.raises(ValueError, match='does not split'):
-        refined_inverse(f, b.reference, TS, {**model, 'current_lag': 2 * C1}, b.gains,
-                        b.delay_samples)
+    # gains no model plant has (ILC-BF can get there): the start comes back, with why
+    f_bad, info = refined_inverse(f, b.reference, TS, {**model, 'current_lag': 2 * C1},
+                                  b.gains, b.delay_samples)
+    assert np.array_equal(f_bad, f) and info.model_rms == []
+    assert info.stopped.startswith('no model plant (') and 'does not split' in info.stopped
     with pytest.raises(ValueError, match='needs the feedback gains'):
         compute_feedforward(_spec(2), b.reference, TS, b.delay_samples)
+
+
+def test_ilc_bf_keeps_the_gains_of_a_simulated_model_admissible(monkeypatch):
+    # Closed form of the projection, and that what it returns is a valid inverse.
+    bases = BASES + ('ripple_sin', 'ripple_cos')
+    theta = np.array(THETA + (0.01, -0.02))
+    assert np.array_equal(admissible_gains(bases, theta, 1e-4), theta)  # valid: unchanged
+    bad = np.array([0.2, -0.05, -0.1, -1e-6, -1.4e-7, 0.8, 0.8])
+    got = admissible_gains(bases, bad, 1e-4)
+    assert got.tolist()[:5] == [0.2, 1e-4, 0.0, 0.0, 0.0]
+    assert math.hypot(*got[5:]) == pytest.approx(RIPPLE_CAP, rel=1e-12)
+    assert got[5] == pytest.approx(got[6], rel=1e-12)  # the phase kept
+    check_inverse_bases(bases, got)
+    # ILC-BF whose updates push the snap gain below 0 (as noise did in realtime): the
+    # projection holds it at 0 and every trial runs (the controller would refuse it).
+    b = SimulationBackend(config_for(variant('friction_5pct')))
+    b.set_task(single_move(b.config.task, 0.004, 40.0))
+    bases = ('velocity', 'acceleration', 'coulomb', 'snap')
+    theta0 = (0.2, 0.06, 3.583 / 15.0, 0.0)
+    sp = ProcessSensitivity.from_models(b.config.nominal_model, b.gains, b.delay_samples)
+    seen = []
+
+    def runner(theta):
+        seen.append(list(theta))
+        return b.run(FeedforwardSpec('wiener', theta=tuple(theta), phi=PHI, bases=bases,
+                                     coulomb_velocity=VS, inverse='simulated'))
+
+    def downhill(self, theta, error):
+        return np.asarray(theta) - np.array([0.0, 0.0, 0.0, 1e-8])
+
+    monkeypatch.setattr(BasisIlc, 'update', downhill)
+    result = run_ilc_bf(runner, sp, preview(b.reference, b.delay_samples), theta0, 3,
+                        phi=PHI, bases=bases, coulomb_velocity=VS, inverse='simulated')
+    assert [t[3] for t in seen] == [0.0, 0.0, 0.0] and result.theta[3] == 0.0
+    with pytest.raises(ValueError, match='snap gain'):
+        runner(theta0[:3] + (-1e-8,))

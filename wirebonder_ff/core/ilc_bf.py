@@ -29,7 +29,7 @@ import numpy as np
 
 from .bases import (COULOMB_VELOCITY, DEFAULT_BASES, feedforward_basis, operator_jacobian,
                     RIPPLE_BASES, RIPPLE_PERIOD)
-from .simulated_inverse import inverse_jacobian
+from .simulated_inverse import admissible_gains, check_inverse_bases, inverse_jacobian
 
 __all__ = ['BasisIlc', 'IlcBfResult', 'run_ilc_bf']
 
@@ -183,7 +183,10 @@ def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gai
     ripple_period : float
         Period of the ripple bases [m].
     inverse : str
-        ``bases`` or ``simulated`` (see :class:`BasisIlc`).
+        ``bases`` or ``simulated`` (see :class:`BasisIlc`); a simulated model's
+        updates are projected onto its admissible gains
+        (:func:`~wirebonder_ff.core.simulated_inverse.admissible_gains`, the
+        acceleration gain kept above 1e-3 of its start).
 
     Returns
     -------
@@ -194,6 +197,8 @@ def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gai
     learner = BasisIlc(sp, r, w_relative, gain, bases, coulomb_velocity, ripple_period,
                        theta0, inverse)
     theta = np.asarray(theta0, dtype=float)
+    if inverse == 'simulated':
+        least_mass = 1e-3 * check_inverse_bases(bases, theta)[1]
     described = {}
     if nonlinearity is not None:
         described = {'name': nonlinearity.name, **nonlinearity.parameters()}
@@ -205,5 +210,7 @@ def run_ilc_bf(runner, sp, r, theta0, trials, phi=math.inf, w_relative=1e-8, gai
         if progress is not None:
             progress(j, theta, rec)
         theta = learner.update(theta, rec.e)
+        if inverse == 'simulated':
+            theta = admissible_gains(bases, theta, least_mass)
     result.theta = theta
     return result

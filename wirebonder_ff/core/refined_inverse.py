@@ -76,13 +76,15 @@ class Refinement:
     Attributes
     ----------
     model_rms : list of float
-        The model loop's tracking error rms [m] of f_0 and of every accepted step.
+        The model loop's tracking error rms [m] of f_0 and of every accepted step
+        (empty without a model plant).
     halvings : int
         Steps halved in all.
     stopped : str
-        Why it ended: ``iterations``, ``tolerance``, ``no descent``, or ``no model
-        loop (...)`` when the feedback does not stabilise the model plant (the first
-        order is returned).
+        Why it ended: ``iterations``, ``tolerance``, ``no descent``; ``no model
+        loop (...)`` when the feedback does not stabilise the model plant, ``no
+        model plant (...)`` for gains no model plant has (``model_rms`` empty):
+        the first order is returned.
 
     """
 
@@ -223,7 +225,13 @@ def refined_inverse(f0, r, sample_time, model, gains, loop_delay, drive_delay=0,
     args = (model['theta'], model['bases'], model['coulomb_velocity'], model['phi'],
             model['nonlinearity'], model['ripple_period'], model['current_lag'])
     out = Refinement()
-    params = loop.plant_parameters(*args)
+    try:
+        params = loop.plant_parameters(*args)
+    except ValueError as err:
+        # Gains no model plant has (ILC-BF can move a lag beyond c1, a mode beyond
+        # Nyquist): nothing to simulate, the first order stands.
+        out.stopped = f'no model plant ({err})'
+        return f, out
     if iterations > 0:
         nominal = replace(NominalModel.from_plant_parameters(params),
                           delay_samples=params.delay_samples)

@@ -44,8 +44,8 @@ import numpy as np
 
 from .bases import feedforward_basis, RIPPLE_BASES, RIPPLE_FLOOR, RIPPLE_PERIOD
 
-__all__ = ['INVERSES', 'INVERSE_BASES', 'SATURATED', 'NEAR_REST', 'STIFF_STEP',
-           'check_inverse_bases', 'output_dynamics', 'prefiltered_reference',
+__all__ = ['INVERSES', 'INVERSE_BASES', 'SATURATED', 'NEAR_REST', 'STIFF_STEP', 'RIPPLE_CAP',
+           'check_inverse_bases', 'admissible_gains', 'output_dynamics', 'prefiltered_reference',
            'ripple_modulation', 'simulated_inverse', 'inverse_jacobian']
 
 #: How a feedforward computes the input x of h: ``bases`` (the rows ``Psi(r) theta``) or
@@ -122,6 +122,50 @@ def check_inverse_bases(bases, theta):
         raise ValueError('feedforward.inverse simulated: the ripple amplitude '
                          'hypot(ripple_sin, ripple_cos) must be < 1')
     return out
+
+
+#: Largest ripple amplitude hypot(c_s, c_c) :func:`admissible_gains` leaves.
+RIPPLE_CAP = 0.9
+
+
+def admissible_gains(bases, theta, least_mass):
+    """
+    Project gains onto those of a simulated inverse (:func:`check_inverse_bases`).
+
+    ILC-BF relearns every gain of a simulated model from the trials of one
+    reference; noise can carry a small jerk or snap gain below zero (realtime,
+    the combined plant: snap -1.4e-7 on the seventh reference), which no model
+    plant has and the controller refuses. The gains are clipped instead: the
+    acceleration gain to at least ``least_mass``, the coulomb, jerk and snap
+    gains to at least 0, the ripple amplitude to at most :data:`RIPPLE_CAP`.
+
+    Parameters
+    ----------
+    bases : sequence of str
+        The model's bases.
+    theta : array_like
+        One gain per basis.
+    least_mass : float
+        The least acceleration gain theta_m [A s^2/m], > 0.
+
+    Returns
+    -------
+    numpy.ndarray
+        The projected gains (a copy).
+
+    """
+    theta = np.array(theta, dtype=float)
+    index = {b: i for i, b in enumerate(bases)}
+    theta[index['acceleration']] = max(theta[index['acceleration']], float(least_mass))
+    for name in ('coulomb', 'jerk', 'snap'):
+        if name in index:
+            theta[index[name]] = max(theta[index[name]], 0.0)
+    if 'ripple_sin' in index or 'ripple_cos' in index:
+        rows = [index[b] for b in RIPPLE_BASES if b in index]
+        amplitude = math.hypot(*theta[rows])
+        if amplitude > RIPPLE_CAP:
+            theta[rows] *= RIPPLE_CAP / amplitude
+    return theta
 
 
 def ripple_modulation(rm, bases, theta, ripple_period=RIPPLE_PERIOD):

@@ -361,8 +361,9 @@ class ControllerNode(Node):
             self.get_logger().warning(f'trial {meta["trial_id"]}: the refinement of the '
                                       f'feedforward failed ({err}); first order used')
         else:
-            meta['refined'] = {'iterations': len(refinement.model_rms) - 1,
-                               'model_rms': refinement.model_rms[-1],
+            rms = refinement.model_rms
+            meta['refined'] = {'iterations': max(len(rms) - 1, 0),
+                               'model_rms': rms[-1] if rms else None,
                                'stopped': refinement.stopped}
         self._begin(r, f, meta)
 
