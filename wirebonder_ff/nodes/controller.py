@@ -354,7 +354,7 @@ class ControllerNode(Node):
         self._preparing = None
         try:
             f, refinement = future.result()
-        except (ValueError, np.linalg.LinAlgError) as err:
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as err:
             # The model loop refused (e.g. its NOILC closed loop is not stable): the
             # trial runs the first-order inverse, and its record says why.
             meta['refine_error'] = str(err)
