@@ -1,6 +1,5 @@
 """The simulated inverse of the rigid body with friction, its closed loop and its fit."""
 
-from dataclasses import replace
 import functools
 import math
 
@@ -483,24 +482,3 @@ def test_a_simulated_model_is_not_fitted_when_one_of_fewer_bases_explains_the_tr
     assert 'explains the trial to the noise): inverse_lag' in pruned.criterion
     full = choose_model(sp, f, r_fit, names, closed_loop=model)
     assert 'inverse_lag' in full.fits and full.best == pruned.best == 'inverse'
-
-
-def test_the_output_error_fit_finds_the_ripple_period_from_a_start_3_pct_off():
-    # As above, but started from the ripple rows' fit with its period 3 % long: the period
-    # comes back through the start on PERIOD_GRID (on these noise-free data of the class it
-    # does without the grid too; where it did not, realtime on the combined plant, 2.8 x
-    # NOILC's rms of misfit became 0.79 x, is a recorded trial: the session 9 note).
-    c = (0.03 * math.cos(0.7), 0.03 * math.sin(0.7))
-    bases = VAC + RIPPLE
-    theta = THETA + c
-    sp, _, r_fit, model = friction_data()
-    x = simulated_inverse(r_fit, TS, theta, bases, VS, 0.02)
-    f = PHI * np.arctanh(x / PHI)
-    measured = model.error(f, theta, bases, VS, PHI, ripple_period=0.02)
-    data = ClosedLoopModel(model.reference, TS, model.gains, model.loop_delay, 0,
-                           model.motor_constant, model.u_max, measured=measured)
-    rows = fit_model(sp, f, r_fit, replace(CANDIDATES['inverse_ripple'], inverse='bases'))
-    start = replace(rows, ripple_period=0.0206)
-    fit = fit_model(sp, f, r_fit, CANDIDATES['inverse_ripple'], closed_loop=data, start=start)
-    assert fit.ripple_period == pytest.approx(0.02, rel=1e-4)
-    assert math.hypot(*fit.theta[3:]) == pytest.approx(0.03, rel=1e-3)

@@ -774,11 +774,6 @@ PERIOD_FACTOR = 1.2
 #: takes (the rest is the mode's damping ``2 zeta / w``, kept > 0).
 LAG_LIMIT = 0.98
 
-#: Relative offsets of the ripple period from the rows' estimate the output-error fit is
-#: started from (the best of them, with the lag shares): over a travel of a third of the
-#: period the fit stopped 2.2 % long from the rows' start (realtime, the combined plant).
-PERIOD_GRID = (-0.03, -0.015, 0.0, 0.015, 0.03)
-
 #: A fitted lag below this many samples is taken as none (its bandwidth would cost the
 #: model plant's ripple integration sub-steps, ``plant_parameters.SUBSTEP_BANDWIDTH``, and
 #: it acts within 5 % of a sample).
@@ -900,24 +895,13 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
         return e * scale if wsel is None else e * wsel * scale
 
     p0 = np.clip(p0, lo, hi)
-    # Starts: the best of the lag shares and ripple periods on their grids (one simulated
-    # trial each): the misfit has local minima in both.
-    shares = LAG_GRID if estimate_lag else (None,)
-    periods = [math.log(period0) + math.log1p(x) for x in PERIOD_GRID] if estimate_period \
-        else (None,)
-    best = (math.inf, p0.copy())
-    for share in shares:
-        for log_period in periods:
-            trial = p0.copy()
-            if share is not None:
-                trial[i_lag] = share
-            if log_period is not None:
-                trial[i_period] = min(max(log_period, lo[i_period]), hi[i_period])
-            res = fun(trial)
-            cost = float(res @ res)
-            if cost < best[0]:
-                best = (cost, trial)
-    p0 = best[1]
+    if estimate_lag:
+        costs = []
+        for share in LAG_GRID:
+            p0[i_lag] = share
+            res = fun(p0)
+            costs.append(float(res @ res))
+        p0[i_lag] = LAG_GRID[int(np.argmin(costs))]
     x_scale = np.maximum(np.abs(p0), 1e-6) * 1e-2
     if estimate_lag:
         x_scale[i_lag] = 1e-2  # a share, of order 1
