@@ -207,9 +207,11 @@ CANDIDATES = {
 #: saturation of no known shape, and the simulated inverse of the rigid body with Coulomb
 #: friction (``inverse``, ``inverse_algebraic``: what the friction does within the sample of
 #: a move start, which no row of the reference expresses), also with a lag, a mode or a
-#: ripple (``inverse_lag``, ``inverse_flex``, ``inverse_ripple``; 2.64 / 1.65 / 1.47 x the
-#: floor on 3 % friction with 2 kHz, 550 Hz, 2 % / 40 mm, where the rows gave 11.1 / 9.7 /
-#: 142 x) and all of it (``inverse_full``). On the rigid stage jerk and snap
+#: ripple (``inverse_lag``, ``inverse_flex``, ``inverse_ripple``; 0.95 / 0.94 / 1.47 x the
+#: floor on 3 % friction with 2 kHz, 550 Hz, 2 % / 40 mm, the first two refined on their
+#: model (:mod:`.refined_inverse`), where the rows gave 11.1 / 9.7 / 142 x) and all of it
+#: with a lag besides the mode (``inverse_full``: 1.34 x on the combined plant). On the
+#: rigid stage jerk and snap
 #: only fit f_NOILC's own small systematic errors: the choice rule (significance, noise
 #: tie) keeps them out.
 DEFAULT_CANDIDATES = tuple(CANDIDATES[k] for k in
