@@ -75,7 +75,8 @@ def test_identified_model_matches_the_truth(name):
     assert res.fit_error < 0.05
     d = res.as_dict()
     assert set(d) == {'mass_over_kf', 'damping_over_kf', 'flex_modes', 'current_loop_hz',
-                      'fit_error', 'seconds'}
+                      'fit_error', 'seconds', 'force_ripple'}
+    assert d['force_ripple'] is None   # identify() has no loop: the FRF alone
     assert d['current_loop_hz'] == 0.0   # no current loop in these plants: none fitted
     assert 0.0 < d['seconds'] < 30.0
 

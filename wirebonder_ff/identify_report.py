@@ -5,7 +5,8 @@ The identification step of ``reproduce`` and its Bode figure.
 excitation trials, FRF and fit: ``OfflineDriver.identify`` offline, the
 ``/ilc_learner/identify`` service through the node set) and returns the
 results.json entry ``identification`` {mass_over_kf, damping_over_kf,
-flex_modes: [{frequency_hz, damping}], current_loop_hz, fit_error, seconds} with the truth
+flex_modes: [{frequency_hz, damping}], current_loop_hz, fit_error, seconds, force_ripple}
+with the truth
 it is compared to, plus the data of the Bode figure. The identified model is the
 learner's from then on: the paper's experiment runs on it.
 
@@ -38,7 +39,7 @@ BODE_FIGURE = ('fig_identification_bode.png',
                'nominal model and the simulated truth (its linear part).')
 
 _KEYS = ('mass_over_kf', 'damping_over_kf', 'flex_modes', 'current_loop_hz', 'fit_error',
-         'seconds')
+         'seconds', 'force_ripple')
 
 
 def identification_step(config, driver, progress):
@@ -73,7 +74,9 @@ def identification_step(config, driver, progress):
              'damping_over_kf': p.damping / p.motor_constant,
              'flex_modes': ([{'frequency_hz': p.flex_frequency_hz, 'damping': p.flex_damping}]
                             if p.flex_frequency_hz > 0.0 else []),
-             'current_loop_hz': p.current_loop_bandwidth_hz}
+             'current_loop_hz': p.current_loop_bandwidth_hz,
+             'force_ripple': {'period': p.ripple_period, 'amplitude': p.ripple_amplitude,
+                              'phase': p.ripple_phase}}
     try:
         out = dict(driver.identify())
     except (IdentificationError, LearningError) as err:
@@ -97,6 +100,11 @@ def identification_step(config, driver, progress):
              f'({100 * summary["mass_over_kf_error"]:+.2f} % off the truth), modes '
              f'{[round(m["frequency_hz"], 1) for m in summary["flex_modes"]]} Hz, '
              f'fit error {summary["fit_error"]:.3g}')
+    ripple = summary.get('force_ripple')
+    if ripple and ripple['found']:
+        progress(f'      force ripple found: {100 * ripple["amplitude"]:.3g} % over '
+                 f'{1e3 * ripple["period"]:.5g} mm (explains {100 * ripple["explained"]:.3g} % '
+                 'of the non-periodic error); the ripple models take its period')
     return summary, _with_truth(config, bode)
 
 
@@ -221,8 +229,24 @@ def identification_section(results, output_dir):
         lines += [f'- m/Kf {ident["mass_over_kf"]:.5g} A s^2/m (truth '
                   f'{ident["truth"]["mass_over_kf"]:.5g}), d/Kf '
                   f'{ident["damping_over_kf"]:.4g} A s/m', f'- flexible modes: {modes}',
-                  f'- relative rms misfit {ident["fit_error"]:.3g}, {ident["seconds"]:.2f} s',
-                  '']
+                  f'- relative rms misfit {ident["fit_error"]:.3g}, {ident["seconds"]:.2f} s']
+        lines += _ripple_lines(ident.get('force_ripple'), ident['truth'].get('force_ripple'))
+        lines += ['']
     if (Path(output_dir) / BODE_FIGURE[0]).exists():
         lines += [f'![Identification]({BODE_FIGURE[0]})', '', f'*{BODE_FIGURE[1]}*', '']
     return lines
+
+
+def _ripple_lines(ripple, truth):
+    """Return the report's line on the force ripple the excitation showed (or none)."""
+    if not ripple:
+        return []
+    true = (f'; truth {100 * truth["amplitude"]:.3g} % over {1e3 * truth["period"]:.5g} mm'
+            if truth and truth.get('amplitude') else '; the truth has none')
+    if not ripple['found']:
+        return [f'- force ripple: none found (the best period explains '
+                f'{100 * ripple["explained"]:.3g} % of the non-periodic error){true}']
+    return [f'- force ripple: {100 * ripple["amplitude"]:.3g} % over '
+            f'{1e3 * ripple["period"]:.5g} mm, phase {ripple["phase"]:.3g} rad (explains '
+            f'{100 * ripple["explained"]:.3g} % of the non-periodic error; the ripple models '
+            f'take this period){true}']

@@ -78,6 +78,10 @@ class IdentificationResult:
     cost : float
         Weighted least-squares cost of the fit (sum of squared weighted
         residuals) [-].
+    force_ripple : wirebonder_ff.core.force_ripple.RippleEstimate or None
+        The force ripple read off the excitation records
+        (:func:`~wirebonder_ff.core.force_ripple.estimate_force_ripple`); None
+        when not estimated (an FRF-only identification).
 
     """
 
@@ -98,6 +102,7 @@ class IdentificationResult:
     delay_samples: int = 0
     current_loop_hz: float = 0.0
     cost: float = math.nan
+    force_ripple: object = None
 
     @property
     def mass(self):
@@ -145,7 +150,9 @@ class IdentificationResult:
                 'flex_modes': [{'frequency_hz': float(f), 'damping': float(z)}
                                for f, z in self.flex_modes],
                 'current_loop_hz': float(self.current_loop_hz),
-                'fit_error': float(self.fit_error), 'seconds': float(self.seconds)}
+                'fit_error': float(self.fit_error), 'seconds': float(self.seconds),
+                'force_ripple': None if self.force_ripple is None
+                else self.force_ripple.as_dict()}
 
 
 def _first_mode(lag):

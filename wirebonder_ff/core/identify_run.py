@@ -27,7 +27,7 @@ lines drive the velocity of the response and carry little information on m/Kf,
 which the plant's 1/w^2 gain makes easy to see anyway), 15 mm/s: the predicted
 peak velocity of the excitation's own response on the nominal model is about
 11.5 mm/s, so the move never reverses and the smoothed friction sign stays at
-+-1. Travel: 15 mm/s x 2.2 s = 33 mm out and back (the previous single-trial
++-1. Travel: 15 mm/s x 2.2 s less the ramps = 30 mm out and back (the previous single-trial
 design needed 0.16 m).
 
 Late commands (wall clock)
@@ -52,6 +52,7 @@ import numpy as np
 
 from .correction import on_time_record
 from .excitation import design_excitation, predict_excitation_velocity
+from .force_ripple import estimate_force_ripple, RippleEstimate
 from .frf import estimate_frf, IdentificationError
 from .identification import fit_nominal_model, IdentificationResult
 from .parameter_table import node_defaults
@@ -225,6 +226,9 @@ def run_identification(backend, settings, model, gains=None, progress=None):
             err.frf = est   # the measurement stands; the model form does not fit it
         raise err
     result.full_frf = est   # the whole measured band, for the robustness filter
+    # The identified loop (its whole delay, loop and drive, is in the fitted model).
+    result.force_ripple = estimate_force_ripple(
+        design, records_used, replace(result.nominal_model(), servo_rate_hz=1.0 / ts), gains)
     result.seconds = time.perf_counter() - t0
     return result
 
@@ -337,4 +341,6 @@ def identification_from_state(arr, header):
         seconds=float(header.get('seconds', 0.0)),
         delay_samples=int(header.get('delay_samples', 0)),
         current_loop_hz=float(header.get('current_loop_hz', 0.0)),
-        parameter_std=dict(header.get('parameter_std') or {}))
+        parameter_std=dict(header.get('parameter_std') or {}),
+        force_ripple=RippleEstimate.from_dict(header['force_ripple'])
+        if header.get('force_ripple') else None)

@@ -21,7 +21,7 @@ from .bases import DEFAULT_BASES
 from .closed_loop_model import ClosedLoopModel
 from .correction import corrected_error
 from .feedforward import FeedforwardSpec, preview
-from .feedforward_models import with_ripple_period
+from .feedforward_models import LEAST_RIPPLE_PERIOD, with_ripple_period
 from .ilc_bf import run_ilc_bf
 from .learning_machine import LearningError
 from .model_choice import choose_model
@@ -81,7 +81,13 @@ class FitSteps:
             why = '' if converged else (
                 f'NOILC not converged: best rms {noise:.3g} m > {SIMULATED_CONVERGENCE:g} x '
                 f'its noise estimate {self.noise_rms:.3g} m')
-            candidates = with_ripple_period(self.candidates, self.ripple_period)
+            period = self.fit_ripple_period
+            if period and not self.ripple_period:
+                ripple = self.identification.force_ripple
+                self.events.append(
+                    f'fit: the ripple models take the period {period * 1e3:.5g} mm of the '
+                    f'{ripple.amplitude * 100:.3g} % force ripple found by identification')
+            candidates = with_ripple_period(self.candidates, period)
             self.models = choose_model(sp, self.feedforward, r, candidates,
                                        noise_rms=noise, closed_loop=loop,
                                        simulated_reason=why)
@@ -94,6 +100,24 @@ class FitSteps:
             for fit in self.models.fits.values():
                 fit.preview_samples = drive
         return self.wiener
+
+    @property
+    def fit_ripple_period(self):
+        """
+        Return the ripple period the fit gives its ripple candidates [m]; 0: they estimate it.
+
+        ``fit.ripple_period`` when set; else the period of a force ripple the
+        identification found in its excitation trials
+        (:mod:`~wirebonder_ff.core.force_ripple`: they travel over a period or
+        more, the training task often less); else 0 (the fit estimates it from
+        the training trials).
+        """
+        if self.ripple_period:
+            return self.ripple_period
+        found = getattr(self.identification, 'force_ripple', None)
+        if found is None or not found.found or found.period < LEAST_RIPPLE_PERIOD:
+            return 0.0
+        return found.period
 
     def closed_loop_model(self, sample_time, gains, delay_samples):
         """

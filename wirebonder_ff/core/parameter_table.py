@@ -281,7 +281,8 @@ PARAMETERS = {
            max_length=32, item_check=parse_candidate),
         _p('fit.ripple_period', 0.0, 'period of the force ripple the ripple models of '
            'fit.candidates use, e.g. the magnet pole pitch from the motor data sheet [m]; '
-           '0 = estimated from the trials (one more parameter)', 0.0, 1e3,
+           '0 = that of a force ripple the identification found, else estimated from the '
+           'training trials (one more parameter)', 0.0, 1e3,
            item_check=check_ripple_period),
         _p('trial_timeout', 60.0, 'time allowed for one trial [s]', 0.1, 3600.0),
         _p('state_dir', '', 'directory of the persisted learned state; empty = '
