@@ -14,6 +14,7 @@ Identification through the node set: excitation trials and ``/ilc_learner/identi
 """
 
 import contextlib
+import math
 import threading
 
 from node_client import config_dict, node_command, node_set, write_config
@@ -117,7 +118,10 @@ def _progress(client):
 
 @pytest.mark.timeout(240)
 def test_identify_service_finds_the_flexible_mode_and_sets_the_model(tmp_path):
-    data = config_dict(plant=FLEX)
+    # With a 2 % force ripple over 20 mm: the reply carries the ripple read off the
+    # excitation records (the core's estimate; test_core_force_ripple.py).
+    data = config_dict(plant={**FLEX, 'force_ripple.amplitude': 0.02,
+                              'force_ripple.period': 0.02, 'force_ripple.phase': 0.5})
     params = write_config(tmp_path / 'params.yaml', data)
     truth = config_from_dict(data).plant
     with ros_context() as ros:
@@ -133,7 +137,12 @@ def test_identify_service_finds_the_flexible_mode_and_sets_the_model(tmp_path):
             client.spin_for(0.3)
     ident = reply['identification']
     assert set(ident) >= {'mass_over_kf', 'damping_over_kf', 'flex_modes', 'fit_error',
-                          'seconds'}
+                          'seconds', 'force_ripple'}
+    ripple = ident['force_ripple']
+    assert ripple['found'], ripple
+    assert ripple['period'] == pytest.approx(0.02, rel=5e-3)
+    assert ripple['amplitude'] == pytest.approx(0.02, rel=0.05)
+    assert math.remainder(ripple['phase'] - 0.5, 2 * math.pi) == pytest.approx(0.0, abs=0.1)
     assert ident['mass_over_kf'] == pytest.approx(truth.mass / truth.motor_constant, rel=0.02)
     (mode,) = ident['flex_modes']
     assert mode['frequency_hz'] == pytest.approx(400.0, rel=0.03)
