@@ -39,10 +39,12 @@ of :data:`GRID_POINTS` periods between :data:`PERIOD_RANGE` times the travel,
 refined by a bounded scalar search (:func:`~.shape_search.search_scalar`).
 
 A ripple counts as found (:attr:`RippleEstimate.found`) when it explains at
-least :data:`LEAST_EXPLAINED` of the non-periodic error's energy and its
-amplitude is at least :data:`LEAST_AMPLITUDE`. On the test plants of
-``plant_variants`` (34 plants) the ripple plants explain 0.86-0.998 of it and
-all others at most 0.14 (a drive delay of 2 samples; 0.03 or less otherwise).
+least :data:`LEAST_EXPLAINED` (0.3) of the non-periodic error's energy and its
+amplitude is at least :data:`LEAST_AMPLITUDE` (0.1 %). On the test plants of
+``plant_variants`` (34 plants, offline) the ripple plants explain 0.86-0.998 of
+it and all others at most 0.14 (a drive delay of 2 samples, amplitude 0.009 %;
+0.03 or less otherwise); realtime, the residue of the late commands'
+correction is non-periodic too (the combined plant: 0.58).
 A period whose ripple advances by a whole number of periods per excitation
 period (``v Np Ts / P`` an integer: 7.5 mm, 3.75 mm, ... at the defaults) is
 periodic in time too and invisible here: its regressors vanish, it explains
@@ -69,8 +71,10 @@ PERIOD_RANGE = (1.0 / 30.0, 2.0)
 #: Log-spaced grid points of the period search (2.1 % apart over PERIOD_RANGE).
 GRID_POINTS = 200
 
-#: Least share of the non-periodic error's energy a found ripple explains [-].
-LEAST_EXPLAINED = 0.5
+#: Least share of the non-periodic error's energy a found ripple explains [-]. Offline the
+#: ripple plants explain 0.86-0.998, the others at most 0.14 (with a negligible amplitude);
+#: realtime the late commands' residue lowers it (the combined plant: 0.58).
+LEAST_EXPLAINED = 0.3
 
 #: Least relative amplitude a of a found ripple [-].
 LEAST_AMPLITUDE = 1e-3
