@@ -41,12 +41,43 @@ class _Recording:
         return rec
 
 
+class _LateRecording(_Recording):
+    """Excitation trials in which a seeded share of the commands comes late.
+
+    At a late sample the plant keeps the previous command, as the realtime plant
+    does when the controller's answer misses its period.
+    """
+
+    def __init__(self, config, fraction, seed=3):
+        super().__init__(config)
+        self.rng = np.random.default_rng(seed)
+        self.fraction = fraction
+
+    def run_excitation(self, reference, feedforward):
+        loop = self.backend.loop
+        controller, plant, line = loop.controller, loop.plant, loop.delay
+        late = self.rng.random(len(reference) + 10_000) < self.fraction
+        controller.begin_trial(np.asarray(reference), np.asarray(feedforward),
+                               {'excitation': True})
+        held, k = line.applied, 0
+        while controller.active:
+            u = controller.step(plant.measurement, line.applied)
+            if not late[k]:
+                held = u
+            plant.advance(line.push(held))
+            k += 1
+        rec = controller.take_record()
+        rec.meta['excitation'] = True
+        self.records.append(rec)
+        return rec
+
+
 @functools.lru_cache(maxsize=None)
-def identified(variant, phase=0.0, **plant):
+def identified(variant, phase=0.0, late=0.0, **plant):
     """Identify a variant's plant; return (config, learner, result, backend)."""
     config = config_for(variant, {'plant_simulator': {'ros__parameters': {
         'force_ripple.phase': phase, **plant}}})
-    backend = _Recording(config)
+    backend = _LateRecording(config, late) if late else _Recording(config)
     learner = FeedforwardLearner.from_parameters(config['ilc_learner'])
     result = learner.identify(backend)
     return config, learner, result, backend
@@ -81,6 +112,23 @@ def test_no_ripple_is_found_without_one_or_with_one_periodic_in_time(variant, pl
     assert not est.found
     assert est.explained < LEAST_EXPLAINED
     assert len(backend.records) == 2
+
+
+@pytest.mark.parametrize('variant', ['ripple_2pct_20mm', 'default'])
+def test_late_commands_are_regressed_not_taken_for_a_ripple(variant):
+    # 3 % of the excitation's commands late (realtime saw 2-3 %): their response is
+    # regressed besides the ripple's and does not count in the share explained.
+    _, _, result, backend = identified(variant, 0.5, late=0.03)
+    late = [int(np.count_nonzero(rec.u_applied != rec.u)) for rec in backend.records]
+    assert min(late) > 50, late
+    est = result.force_ripple
+    if variant == 'default':
+        assert not est.found and est.explained < 0.1
+        return
+    assert est.found and est.explained > 0.9
+    assert est.period == pytest.approx(0.02, rel=5e-3)
+    assert est.amplitude == pytest.approx(0.02, rel=0.05)
+    assert math.remainder(est.phase - 0.5, 2 * math.pi) == pytest.approx(0.0, abs=0.05)
 
 
 def test_the_estimate_validates_its_records():

@@ -33,8 +33,13 @@ period P it regresses that part on the non-periodic part of
   them; the truth's own loop 0.5 %),
 
 with the position p of the record's ``y`` taken at the sample where the command
-acts (shifted by the model's input delay). Both records (out and back) share
-the ripple. The period is the minimiser of the residual over a log-spaced grid
+acts (shifted by the model's input delay), u the applied command. Both records
+(out and back) share the ripple. Commands that came late (realtime: the plant
+held the previous one) are an input perturbation ``u_applied - u`` that is not
+periodic either: its response through the same two loops is regressed too (on
+the raw records; without it they hide a 2 % ripple, and their on-time
+correction through SP_hat alone left a residue: the realtime combined plant
+explained 0.58 with it, 0.64 now). The period is the minimiser of the residual over a log-spaced grid
 of :data:`GRID_POINTS` periods between :data:`PERIOD_RANGE` times the travel,
 refined by a bounded scalar search (:func:`~.shape_search.search_scalar`).
 
@@ -43,8 +48,8 @@ least :data:`LEAST_EXPLAINED` (0.3) of the non-periodic error's energy and its
 amplitude is at least :data:`LEAST_AMPLITUDE` (0.1 %). On the test plants of
 ``plant_variants`` (34 plants, offline) the ripple plants explain 0.86-0.998 of
 it and all others at most 0.14 (a drive delay of 2 samples, amplitude 0.009 %;
-0.03 or less otherwise); realtime, the residue of the late commands'
-correction is non-periodic too (the combined plant: 0.58).
+0.03 or less otherwise); realtime it is lower (the combined plant: 0.64 of
+what the late commands' response leaves; the default plant 0.016).
 A period whose ripple advances by a whole number of periods per excitation
 period (``v Np Ts / P`` an integer: 7.5 mm, 3.75 mm, ... at the defaults) is
 periodic in time too and invisible here: its regressors vanish, it explains
@@ -73,7 +78,7 @@ GRID_POINTS = 200
 
 #: Least share of the non-periodic error's energy a found ripple explains [-]. Offline the
 #: ripple plants explain 0.86-0.998, the others at most 0.14 (with a negligible amplitude);
-#: realtime the late commands' residue lowers it (the combined plant: 0.58).
+#: realtime it is lower (the combined plant: 0.64 of what the late commands leave).
 LEAST_EXPLAINED = 0.3
 
 #: Least relative amplitude a of a found ripple [-].
@@ -98,7 +103,8 @@ class RippleEstimate:
         phase [rad], in ``(-pi, pi]``; the sign convention of the plant's
         ``force_ripple.phase``.
     explained : float
-        Share of the non-periodic error's energy the ripple explains [-].
+        Share of the non-periodic error's energy the ripple explains [-] (of
+        what the late commands' response leaves of it).
     period_std : float
         Standard deviation of P [m] from the curvature of the residual in P with
         the residual taken as white (an underestimate when it is coloured).
@@ -152,27 +158,41 @@ class _Regression:
                           replace(model, mass=model.mass * (1.0 + MASS_STEP)), gains)]
         self.window = (design.transient_samples, design.period_samples, design.periods)
         d = int(model.delay_samples)
-        self.signals = []
+        self.signals, late = [], []
         for rec in records:
             p = np.asarray(rec.y, dtype=float)
             if d:
                 p = np.concatenate([p[d:], np.full(d, p[-1])])  # where u_k acts
-            self.signals.append((p, np.asarray(rec.u_applied, dtype=float)))
+            applied = np.asarray(rec.u_applied, dtype=float)
+            self.signals.append((p, applied))
+            late.append(applied - np.asarray(rec.u, dtype=float))
+        # Late commands (realtime: the plant held the previous one) are an input
+        # perturbation u_applied - u, non-periodic too: its response through both loops.
+        self.late = [np.column_stack(self._responses(x)) for x in late] \
+            if any(np.any(x) for x in late) else None
         self.target = np.concatenate([_non_periodic(np.asarray(rec.e, dtype=float),
                                                     *self.window) for rec in records])
-        self.energy = float(self.target @ self.target)
+        # What a ripple may explain: the non-periodic energy the late commands leave.
+        res = self.target
+        if self.late is not None:
+            a = np.vstack(self.late)
+            res = self.target - a @ np.linalg.lstsq(a, self.target, rcond=None)[0]
+        self.energy = float(res @ res)
+
+    def _responses(self, x):
+        """Return the non-periodic parts of ``SP_hat x`` and of the heavy loop's difference."""
+        base, heavy = (loop.apply(x) for loop in self.loops)
+        return [_non_periodic(base, *self.window), _non_periodic(heavy - base, *self.window)]
 
     def solve(self, period):
-        """Return ``(residual energy, gains (4,))`` at a period [m]."""
+        """Return ``(residual energy, gains)`` at a period [m]; gains 0 and 2: sin, cos."""
         blocks = []
-        for p, u in self.signals:
+        for j, (p, u) in enumerate(self.signals):
             k = 2.0 * math.pi * p / period
-            cols = []
-            for x in (np.sin(k) * u, np.cos(k) * u):
-                base, heavy = (loop.apply(x) for loop in self.loops)
-                cols.append(base)
-                cols.append(heavy - base)
-            blocks.append(np.column_stack([_non_periodic(c, *self.window) for c in cols]))
+            cols = self._responses(np.sin(k) * u) + self._responses(np.cos(k) * u)
+            if self.late is not None:
+                cols += list(self.late[j].T)
+            blocks.append(np.column_stack(cols))
         a = np.vstack(blocks)
         c, *_ = np.linalg.lstsq(a, self.target, rcond=None)
         res = self.target - a @ c
@@ -188,7 +208,8 @@ def estimate_force_ripple(design, records, model, gains):
     design : wirebonder_ff.core.excitation.ExcitationDesign
         The plan of the trials (all records share its multisine and timing).
     records : list of wirebonder_ff.core.trials.TrialRecord
-        The excitation trials (out and back); rows y [m], e [m], u_applied [A].
+        The excitation trials (out and back) as measured, late commands and
+        all; rows y [m], e [m], u [A], u_applied [A].
     model : wirebonder_ff.core.nominal.NominalModel
         The identified nominal model, with the whole input delay (loop and drive).
     gains : wirebonder_ff.core.feedback.PidGains

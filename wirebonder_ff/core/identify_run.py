@@ -228,7 +228,7 @@ def run_identification(backend, settings, model, gains=None, progress=None):
     result.full_frf = est   # the whole measured band, for the robustness filter
     # The identified loop (its whole delay, loop and drive, is in the fitted model).
     result.force_ripple = estimate_force_ripple(
-        design, records_used, replace(result.nominal_model(), servo_rate_hz=1.0 / ts), gains)
+        design, records, replace(result.nominal_model(), servo_rate_hz=1.0 / ts), gains)
     result.seconds = time.perf_counter() - t0
     return result
 
