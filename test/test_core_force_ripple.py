@@ -42,7 +42,8 @@ class _Recording:
 
 
 class _LateRecording(_Recording):
-    """Excitation trials in which a seeded share of the commands comes late.
+    """
+    Excitation trials in which a seeded share of the commands comes late.
 
     At a late sample the plant keeps the previous command, as the realtime plant
     does when the controller's answer misses its period.
