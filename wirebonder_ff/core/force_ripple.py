@@ -41,7 +41,8 @@ the raw records; without it they hide a 2 % ripple, and their on-time
 correction through SP_hat alone left a residue: the realtime combined plant
 explained 0.58 with it, 0.64 now). The period is the minimiser of the
 residual over a log-spaced grid of :data:`GRID_POINTS` periods between
-:data:`PERIOD_RANGE` times the travel, refined by a bounded scalar search (:func:`~.shape_search.search_scalar`).
+:data:`PERIOD_RANGE` times the travel, refined by a bounded scalar search
+(:func:`~.shape_search.search_scalar`).
 
 A ripple counts as found (:attr:`RippleEstimate.found`) when it explains at
 least :data:`LEAST_EXPLAINED` (0.3) of the non-periodic error's energy and its
