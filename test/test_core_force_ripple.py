@@ -22,6 +22,7 @@ from wirebonder_ff.core.identify_run import (identification_from_state, identifi
                                              plan_excitations)
 from wirebonder_ff.core.learning import FeedforwardLearner
 from wirebonder_ff.core.simulated_backend import SimulationBackend
+from wirebonder_ff.identify_report import identification_section
 from wirebonder_ff.plant_variants import config_for
 
 
@@ -173,3 +174,20 @@ def test_the_fit_takes_the_found_period_unless_one_is_given():
     finally:
         learner.identification = result
     assert np.isfinite(result.force_ripple.period)
+
+
+def test_the_report_states_the_found_ripple_against_the_truth(tmp_path):
+    *_, result, _ = identified('ripple_2pct_20mm', 1.0)
+    truth = {'force_ripple': {'period': 0.02, 'amplitude': 0.02, 'phase': 1.0},
+             'mass_over_kf': 0.06}
+    ident = {**result.as_dict(), 'truth': truth}
+    lines = identification_section({'identification': ident}, tmp_path)
+    (line,) = [x for x in lines if x.startswith('- force ripple')]
+    assert f'{1e3 * result.force_ripple.period:.5g} mm' in line
+    assert 'truth 2 % over 20 mm, phase 1 rad' in line and 'take this period' in line
+    ident['force_ripple'] = {**ident['force_ripple'], 'found': False}
+    ident['truth'] = {**truth, 'force_ripple': {'period': 0.02, 'amplitude': 0.0,
+                                                'phase': 0.0}}
+    lines = identification_section({'identification': ident}, tmp_path)
+    (line,) = [x for x in lines if x.startswith('- force ripple')]
+    assert line.startswith('- force ripple: none found') and 'the truth has none' in line

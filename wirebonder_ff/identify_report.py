@@ -241,8 +241,9 @@ def _ripple_lines(ripple, truth):
     """Return the report's line on the force ripple the excitation showed (or none)."""
     if not ripple:
         return []
-    true = (f'; truth {100 * truth["amplitude"]:.3g} % over {1e3 * truth["period"]:.5g} mm'
-            if truth and truth.get('amplitude') else '; the truth has none')
+    true = (f'; truth {100 * truth["amplitude"]:.3g} % over {1e3 * truth["period"]:.5g} mm, '
+            f'phase {truth["phase"]:.3g} rad' if truth and truth.get('amplitude')
+            else '; the truth has none')
     if not ripple['found']:
         return [f'- force ripple: none found (the best period explains '
                 f'{100 * ripple["explained"]:.3g} % of the non-periodic error){true}']
