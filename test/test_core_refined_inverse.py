@@ -16,11 +16,14 @@ import math
 
 import numpy as np
 import pytest
+from scipy.optimize import least_squares
 
+from wirebonder_ff.core import feedforward_models
 from wirebonder_ff.core.closed_loop_model import ClosedLoopModel, split_dynamics
 from wirebonder_ff.core.config import feedforward_from
 from wirebonder_ff.core.feedforward import compute_feedforward, FeedforwardSpec, preview
-from wirebonder_ff.core.feedforward_models import CANDIDATES, fit_model, ModelFit, ModelSpec
+from wirebonder_ff.core.feedforward_models import (CANDIDATES, fit_model, LAG_GROUPS, ModelFit,
+                                                   ModelSpec)
 from wirebonder_ff.core.ilc_bf import BasisIlc, run_ilc_bf
 from wirebonder_ff.core.model_specs import controller_parameters, model_spec
 from wirebonder_ff.core.parameter_table import node_defaults
@@ -104,10 +107,10 @@ def test_a_current_lag_needs_a_simulated_inverse_with_jerk_and_snap():
 
 # ----------------------------------------------------------------------------- the fit
 
-def test_the_output_error_fit_recovers_a_lag_and_a_mode_at_once():
+def test_the_output_error_fit_recovers_a_lag_and_a_mode_at_once(monkeypatch):
     # Data of the model class: the plant of the lag, the mode and friction driven by its
     # first-order inverse; the fit starts from the rows of the same bases and the best
-    # share tau / c1 of LAG_GRID. Without the lag one mode of damping c1 w / 2 = 0.15
+    # share tau / c1 of each of LAG_GROUPS. Without the lag one mode of damping c1 w / 2 = 0.15
     # cannot be both: the fit leaves far more.
     b = backend()
     r_fit = preview(b.reference, b.delay_samples)
@@ -117,8 +120,26 @@ def test_the_output_error_fit_recovers_a_lag_and_a_mode_at_once():
     data = _loop(b.reference, measured)
     spec = ModelSpec('lag_flex', BASES, 'atanh', inverse='simulated', current_lag=0.0,
                      coulomb_velocity=VS)
+    runs = []   # (lag share of the start, end cost) of every trust region
+
+    def spy(fun, x0, **kwargs):
+        end = least_squares(fun, x0, **kwargs)
+        if len(x0) == len(BASES) + 2:   # theta, the lag share, log(phi); not the rows' fit
+            runs.append((float(x0[-2]), float(end.cost)))
+        return end
+    monkeypatch.setattr(feedforward_models, 'least_squares', spy)
     fit = fit_model(sp, f, r_fit, spec, closed_loop=data)
+    # One trust region from the best start of each group of shares; the lowest end is kept.
+    assert len(runs) == len(LAG_GROUPS)
+    assert all(share in group for (share, _), group in zip(runs, LAG_GROUPS))
     assert fit.current_lag == pytest.approx(TAU, rel=2e-2)
+    # A fold of cross-validation starts from the whole fit's lag: one trust region.
+    runs.clear()
+    fold = fit_model(sp, f, r_fit, spec, closed_loop=data, start=fit)
+    c1 = fit.theta[3] / fit.theta[1]
+    assert len(runs) == 1 and runs[0][0] == pytest.approx(fit.current_lag / c1, rel=1e-9)
+    assert fold.current_lag == pytest.approx(fit.current_lag, rel=1e-3)
+    monkeypatch.undo()
     c1, c2 = fit.theta[3] / fit.theta[1], fit.theta[4] / fit.theta[1]
     w, zeta = split_dynamics(c1, c2, fit.current_lag)
     assert w == pytest.approx(W, rel=1e-2) and zeta == pytest.approx(ZETA, rel=0.15)

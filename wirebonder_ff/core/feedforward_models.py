@@ -781,9 +781,19 @@ LAG_LIMIT = 0.98
 #: it acts within 5 % of a sample).
 LEAST_LAG_SAMPLES = 0.05
 
-#: Shares ``tau / c1`` the fit of a lag is started from: the best of them (one closed-loop
-#: simulation each) starts the trust region (the misfit has a local minimum at no lag).
-LAG_GRID = (0.0, 0.25, 0.5, 0.7, 0.85, 0.95)
+#: Groups of shares ``tau / c1`` the fit of a lag is started from: the best start of each
+#: group (one closed-loop simulation per share and v_s of VS_STARTS) starts a trust region,
+#: and the lowest end is kept. The misfit has a local minimum at no lag: on a realtime trial
+#: of the combined plant the best start (share 0, the rows' v_s 0.25 mm/s for 1 mm/s) ended
+#: there at 25 x the noise, the best of the share 0.5 group at 0.87 x (session 10).
+LAG_GROUPS = ((0.0, 0.25), (0.5, 0.7), (0.85, 0.95))
+
+#: All the shares of LAG_GROUPS.
+LAG_GRID = tuple(share for group in LAG_GROUPS for share in group)
+
+#: Factors of the rows' v_s the output-error fit of a lag is started from (each with the
+#: shares of LAG_GROUPS); capped at the range's top.
+VS_STARTS = (1.0, 2.0, 4.0)
 
 #: Scaled residual per sample of a model plant outside what the core plant integrates
 #: (the scaled residuals of a fit are those of ``SP_hat f_NOILC`` normalised to rms 1).
@@ -897,19 +907,37 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
         return e * scale if wsel is None else e * wsel * scale
 
     p0 = np.clip(p0, lo, hi)
-    if estimate_lag:
+    groups = [[p0]]
+    given_lag = start.current_lag if origin == 'the given fit' and start.spec.simulated \
+        else None
+    if estimate_lag and given_lag is not None:
+        # A given fit (cross-validation's folds start from the whole fit): its own lag.
+        c1 = theta_jerk(theta0) / theta0[index['acceleration']]
+        groups = [[_with(p0, i_lag, min(max(given_lag / c1, 0.0), LAG_LIMIT)
+                         if c1 > 0.0 else 0.0)]]
+    elif estimate_lag:
+        # One local fit from the best start of each group of lag shares, v_s from the rows'
+        # and larger (with a lag and a mode the rows err low): the misfit has minima at no
+        # lag and at low v_s, and the best start is not the best end (LAG_GROUPS).
+        vs_starts = [math.log(min(vs0 * k, vs_hi)) for k in VS_STARTS] if estimate_vs \
+            else [None]
+        groups = [[_with(p0, i_lag, share, nb, v) for v in vs_starts for share in group]
+                  for group in LAG_GROUPS]
+    sol = None
+    for starts in groups:
         costs = []
-        for share in LAG_GRID:
-            p0[i_lag] = share
-            res = fun(p0)
+        for p in starts:
+            res = fun(p)
             costs.append(float(res @ res))
-        p0[i_lag] = LAG_GRID[int(np.argmin(costs))]
-    x_scale = np.maximum(np.abs(p0), 1e-6) * 1e-2
-    if estimate_lag:
-        x_scale[i_lag] = 1e-2  # a share, of order 1
-    sol = least_squares(fun, p0, bounds=(lo, hi), method='trf', x_scale=x_scale,
-                        diff_step=1e-7,
-                        xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=SIMULATED_EVALUATIONS)
+        start = starts[int(np.argmin(costs))]
+        x_scale = np.maximum(np.abs(start), 1e-6) * 1e-2
+        if estimate_lag:
+            x_scale[i_lag] = 1e-2  # a share, of order 1
+        end = least_squares(fun, start, bounds=(lo, hi), method='trf', x_scale=x_scale,
+                            diff_step=1e-7, xtol=1e-12, ftol=1e-12, gtol=1e-12,
+                            max_nfev=SIMULATED_EVALUATIONS)
+        if sol is None or end.cost < sol.cost:
+            sol = end
     theta, vs, phi, period, lag = split(sol.x)
     cost_scaled = float(sol.fun @ sol.fun)
     dof = max(int(select.sum()) - sol.x.size, 1)
@@ -938,6 +966,15 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
                     std=std, clipped=int(clipped), coulomb_velocity=float(vs),
                     ripple_period=float(period), current_lag=float(lag),
                     grid={'evaluations': int(sol.nfev), 'start': origin})
+
+
+def _with(p, i, value, j=None, other=None):
+    """Return a copy of the parameter vector p with p[i] = value (and p[j] = other)."""
+    out = np.array(p, dtype=float)
+    out[i] = value
+    if other is not None:
+        out[j] = other
+    return out
 
 
 def predicted_error(fit, sp, f_target, r, closed_loop=None, margin=DOMAIN_MARGIN):
