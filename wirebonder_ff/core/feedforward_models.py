@@ -929,11 +929,11 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
         for p in starts:
             res = fun(p)
             costs.append(float(res @ res))
-        start = starts[int(np.argmin(costs))]
-        x_scale = np.maximum(np.abs(start), 1e-6) * 1e-2
+        x0 = starts[int(np.argmin(costs))]
+        x_scale = np.maximum(np.abs(x0), 1e-6) * 1e-2
         if estimate_lag:
             x_scale[i_lag] = 1e-2  # a share, of order 1
-        end = least_squares(fun, start, bounds=(lo, hi), method='trf', x_scale=x_scale,
+        end = least_squares(fun, x0, bounds=(lo, hi), method='trf', x_scale=x_scale,
                             diff_step=1e-7, xtol=1e-12, ftol=1e-12, gtol=1e-12,
                             max_nfev=SIMULATED_EVALUATIONS)
         if sol is None or end.cost < sol.cost:
@@ -965,7 +965,8 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
                     cost=cost, relative_cost=cost / max(energy, 1e-300),
                     std=std, clipped=int(clipped), coulomb_velocity=float(vs),
                     ripple_period=float(period), current_lag=float(lag),
-                    grid={'evaluations': int(sol.nfev), 'start': origin})
+                    grid={'evaluations': int(sol.nfev), 'start': origin,
+                          'trust_regions': len(groups)})
 
 
 def _with(p, i, value, j=None, other=None):
