@@ -207,10 +207,11 @@ CANDIDATES = {
 #: saturation of no known shape, and the simulated inverse of the rigid body with Coulomb
 #: friction (``inverse``, ``inverse_algebraic``: what the friction does within the sample of
 #: a move start, which no row of the reference expresses), also with a lag, a mode or a
-#: ripple (``inverse_lag``, ``inverse_flex``, ``inverse_ripple``; 0.95 / 0.94 / 1.47 x the
+#: ripple (``inverse_lag``, ``inverse_flex``, ``inverse_ripple``; 0.95 / 0.94 / 1.08 x the
 #: floor on 3 % friction with 2 kHz, 550 Hz, 2 % / 40 mm, the first two refined on their
-#: model (:mod:`.refined_inverse`), where the rows gave 11.1 / 9.7 / 142 x) and all of it
-#: with a lag besides the mode (``inverse_full``: 1.34 x on the combined plant). On the
+#: model (:mod:`.refined_inverse`), the ripple's period found by identification, where the
+#: rows gave 11.1 / 9.7 / 142 x) and all of it with a lag besides the mode
+#: (``inverse_full``: 1.02 x on the combined plant, session 10). On the
 #: rigid stage jerk and snap
 #: only fit f_NOILC's own small systematic errors: the choice rule (significance, noise
 #: tie) keeps them out.
@@ -788,9 +789,6 @@ LEAST_LAG_SAMPLES = 0.05
 #: there at 25 x the noise, the best of the share 0.5 group at 0.87 x (session 10).
 LAG_GROUPS = ((0.0, 0.25), (0.5, 0.7), (0.85, 0.95))
 
-#: All the shares of LAG_GROUPS.
-LAG_GRID = tuple(share for group in LAG_GROUPS for share in group)
-
 #: Factors of the rows' v_s the output-error fit of a lag is started from (each with the
 #: shares of LAG_GROUPS); capped at the range's top.
 VS_STARTS = (1.0, 2.0, 4.0)
@@ -861,7 +859,7 @@ def _fit_simulated(sp, f_target, r, spec, weights, grid_points, phi_range, margi
         lo.append([math.log(period0 / PERIOD_FACTOR)])
         hi.append([math.log(period0 * PERIOD_FACTOR)])
     if estimate_lag:
-        p0.append([0.0])  # replaced by the best of LAG_GRID below
+        p0.append([0.0])  # replaced by the starts of LAG_GROUPS below
         lo.append([0.0])
         hi.append([LAG_LIMIT])
     if with_phi:
