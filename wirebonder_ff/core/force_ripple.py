@@ -249,7 +249,7 @@ def estimate_force_ripple(design, records, model, gains):
     step = 1e-3
     curvature = (problem.solve(period * math.exp(step))[0] - 2.0 * cost
                  + problem.solve(period * math.exp(-step))[0]) / step ** 2
-    dof = max(problem.target.size - 5, 1)
+    dof = max(problem.target.size - c.size - 1, 1)   # the gains and the period
     std = period * math.sqrt(2.0 * cost / dof / curvature) if curvature > 0.0 else math.inf
     found = explained >= LEAST_EXPLAINED and amplitude >= LEAST_AMPLITUDE
     return RippleEstimate(period=float(period), amplitude=float(amplitude),
