@@ -60,7 +60,8 @@ def measure(name, plant):
     truth = config.plant
     row = {'variant': name, 'plant': dict(plant), 'found': est.found,
            'period': est.period, 'amplitude': est.amplitude, 'phase': est.phase,
-           'explained': est.explained, 'period_std': est.period_std,
+           'explained': est.explained,
+           'period_std': est.period_std if math.isfinite(est.period_std) else None,
            'true_period': truth.ripple_period if truth.ripple_amplitude else None,
            'true_amplitude': truth.ripple_amplitude,
            'seconds': time.perf_counter() - t0}
@@ -79,6 +80,13 @@ def _label(row):
             f'{1e3 * plant["force_ripple.period"]:g} mm')
 
 
+def _std(row):
+    """Return the period's std over the period as text ('-' when infinite)."""
+    if row['period_std'] is None or not row['period']:
+        return '-'
+    return f'{100 * row["period_std"] / row["period"]:.2g} %'
+
+
 def table(rows):
     """Return the rows as a markdown table."""
     out = ['| plant | found | period [mm] | error | amplitude | phase error [rad] | explained '
@@ -88,7 +96,7 @@ def table(rows):
         ph = f'{r["phase_error"]:+.3f}' if 'phase_error' in r else '-'
         out.append(f'| {_label(r)} | {"yes" if r["found"] else "no"} | '
                    f'{1e3 * r["period"]:.4g} | {err} | {100 * r["amplitude"]:.3g} % | {ph} | '
-                   f'{r["explained"]:.3f} | {100 * r["period_std"] / r["period"]:.2g} % |')
+                   f'{r["explained"]:.3f} | {_std(r)} |')
     return '\n'.join(out)
 
 
